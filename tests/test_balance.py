@@ -511,18 +511,18 @@ def test_least_norm_solution_is_the_weighted_minimum_norm_solution():
 
 
 def test_dual_line_search_finds_the_root_of_the_piecewise_linear_slope():
-    from imitate_eval.balance import _dual_line_search
+    from imitate_eval.qp_kernels import _line_search as _dual_line_search
 
     # The dual is concave: along a direction g . dy <= 0 on free coordinates (dy = -g / w).
     # One coordinate, y(t) = -1 + 4 t clipped to [-1, 1] (free on [0, 0.5]), g = -1, offset
     # -0.5: phi'(t) = -clip(-1 + 4t) + 0.5 = 1.5 - 4 t, zero at t = 0.375 (by hand).
     t = _dual_line_search(np.array([-1.0]), np.array([4.0]), np.array([-1.0]), np.array([1.0]),
-                          np.array([-1.0]), slope0=1.5, offset=-0.5)
+                          np.array([-1.0]), 1.5, -0.5)
     assert t == pytest.approx(0.375, abs=1e-12)
     # Two coordinates, the second saturating first: y = (2t, 8t) in [-1, 1]^2, g = (-1, -1),
     # offset -2: phi' = 2 - 10 t up to t = 1/8, then 1 - 2 t: zero at t = 0.5 (by hand).
     t = _dual_line_search(np.zeros(2), np.array([2.0, 8.0]), -np.ones(2), np.ones(2),
-                          -np.ones(2), slope0=2.0, offset=-2.0)
+                          -np.ones(2), 2.0, -2.0)
     assert t == pytest.approx(0.5, abs=1e-12)
 
 

@@ -363,16 +363,19 @@ def test_an_empty_session_gives_an_empty_result(nao):
 
 
 def test_integration_matches_pinocchio_on_the_whole_model(nao):
-    # robot.integrate integrates the free flyer alone (the joints add up): the same numbers as
-    # Pinocchio's integrate of the full model (mimic joints expanded).
+    # robot.integrate integrates the free flyer alone (the joints add up), by its own
+    # exponential map: the same numbers as Pinocchio's integrate of the full model (mimic
+    # joints expanded).
     import pinocchio
 
+    # Large turns (beyond pi: the quaternion's sign) and the balancer's tiny ones (the series
+    # form of the exponential, below 1e-4 rad per step).
     rng = np.random.default_rng(0)
-    for _ in range(50):
+    for scale in [3.0] * 50 + [1e-3] * 50:
         q = nao.configuration(rng.uniform(nao.lower_rad, nao.upper_rad), rng.normal(size=3),
                               pinocchio.rpy.rpyToMatrix(*rng.normal(size=3)))
-        v = rng.normal(0.0, 3.0, nao.nv)
-        dt = float(rng.uniform(0.0, 1.0))
+        v = rng.normal(0.0, scale, nao.nv)
+        dt = float(rng.uniform(0.0, 1.0 if scale > 1.0 else 0.02))
         full = pinocchio.integrate(nao.model, nao.full_configuration(q),
                                    nao.velocity_map @ (v * dt))
         expected = np.concatenate([full[:7], q[7:] + v[6:] * dt])
@@ -405,13 +408,18 @@ def test_a_partial_update_leaves_the_soles_and_the_com_as_a_full_one(nao):
         assert np.array_equal(placements[i, :3, 3], position)
 
 
-def test_the_sole_error_map_is_the_position_and_small_rotation_error(nao):
-    # The projection's affine map of the sole placements against the definition: position
-    # difference, and minus the small rotation error, which is the rotation vector (pinocchio
-    # log3) of R_goal R^T up to O(angle^3).
+def test_the_sole_error_is_the_position_and_small_rotation_error(nao):
+    # The projection's sole errors against the definition: position difference, and minus
+    # the axial vector of the skew part of E = R_goal R^T, which is the rotation vector
+    # (pinocchio log3) of E up to O(angle^3).
     import pinocchio
 
-    from imitate_eval.simulate import _Contacts, _small_rotation_error
+    from imitate_eval.qp_kernels import sole_pose_error
+    from imitate_eval.simulate import _Contacts
+
+    def small_rotation_error(rotation, goal_rotation):
+        E = goal_rotation @ rotation.T
+        return 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
 
     rng = np.random.default_rng(2)
     contacts = _Contacts(nao, CFG.balance.base_weight, "fsr")
@@ -425,15 +433,17 @@ def test_the_sole_error_map_is_the_position_and_small_rotation_error(nao):
             turn = pinocchio.exp3(rng.normal(0.0, 1e-3, 3))
             anchors[side] = (turn @ rotation, position + rng.normal(0.0, 1e-4, 3))
         for sides in (SIDES, ("left",), ("right",)):
-            matrix, offset = contacts._error_map(sides, anchors)
+            goal_rotations, goal_positions = contacts._goal(sides, anchors)
             placements = nao.frame_placements(tuple(nao.sole_frames[s] for s in sides))
-            error = placements.reshape(-1) @ matrix + offset
+            error = np.empty(6 * len(sides))
+            largest = sole_pose_error(placements, goal_rotations, goal_positions, error)
+            assert largest == np.abs(error).max()
             expected, log = [], []
             for side in sides:
                 rotation, position = nao.frame_pose(nao.sole_frames[side])
                 goal_rotation, goal_position = anchors[side]
                 expected += [position - goal_position,
-                             -_small_rotation_error(rotation, goal_rotation)]
+                             -small_rotation_error(rotation, goal_rotation)]
                 log += [position - goal_position,
                         -pinocchio.log3(goal_rotation @ rotation.T)]
             assert error == pytest.approx(np.concatenate(expected), abs=1e-15)

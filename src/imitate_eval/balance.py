@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dposv, dpotrf, dpotrs
 
+from . import qp_kernels
 from .errors import SolverError
 
 #: Names of the six rows of a sole's velocity constraint (world-aligned linear, then angular).
@@ -239,7 +240,8 @@ class BalanceStep:
     worked out when first read). The structured solver also leaves its multipliers: of the
     equality rows, then of the ``working`` general inequality rows (indices into the
     structure's ``ineq_rows``, of which there are ``n_general``); passed back as ``previous``
-    they seed the next step. ``solves``: Schur systems solved (0 for Clarabel)."""
+    they seed the next step (``working_rows``: the same indices as an int64 array, as the
+    compiled solver takes them). ``solves``: Schur systems solved (0 for Clarabel)."""
 
     v: np.ndarray
     used_clarabel: bool
@@ -250,6 +252,7 @@ class BalanceStep:
     working: tuple[int, ...] = ()
     n_general: int = 0
     solves: int = 0
+    working_rows: np.ndarray | None = None
 
     @property
     def active_rows(self) -> np.ndarray:
@@ -284,7 +287,7 @@ class _Layout:
     """Views into the builder's buffers and the row labels for one contact set and polygon
     size (the rows' places do not change from step to step)."""
 
-    __slots__ = ("contacts", "frames", "swinging", "n_eq", "n_rows", "jacobians", "A_eq",
+    __slots__ = ("contacts", "n_edges", "frames", "swinging", "n_eq", "n_rows", "jacobians", "A_eq",
                  "com_jacobian", "b_eq", "G", "h", "G_com", "h_com", "G_general", "h_general",
                  "labels_eq", "labels_ineq")
 
@@ -321,7 +324,8 @@ class QPBuilder:
         self._box_lower = (self.lower - JOINT_LIMIT_TOL_RAD) / self.dt
         self._box_vmax = np.concatenate([self.vmax, self.vmax])
         self._box_neg_vmax = -self._box_vmax
-        self._polygon_rows: tuple = (None, None, None)
+        self._last_layout: _Layout | None = None
+        self._edge_distance = np.zeros(self.MAX_EDGES)
         weights = np.ones(nv)
         weights[:6] = cfg.base_weight
         self.P_diagonal = np.diag(weights)
@@ -344,7 +348,6 @@ class QPBuilder:
         self._h = self._bounds[6:]
         self._v_upper = self._bounds[:nv]
         self._v_lower = np.full(nv, -np.inf)
-        self._angles_over_dt = np.zeros(n)
         self._sole_jacobian = np.zeros((6, nv))
         self._upper_row = np.full(nv, -1, dtype=np.intp)
         self._lower_row = np.full(nv, -1, dtype=np.intp)
@@ -364,7 +367,7 @@ class QPBuilder:
                              f"handled")
         n = self.n_joints
         layout = _Layout()
-        layout.contacts = contacts
+        layout.contacts, layout.n_edges = contacts, n_edges
         layout.frames = tuple(self.robot.sole_frames[side] for side in contacts)
         layout.swinging = tuple(side for side in ("left", "right") if side not in contacts)
         layout.n_eq = n_eq = 6 * len(contacts)
@@ -393,11 +396,10 @@ class QPBuilder:
         robot, cfg, dt, n = self.robot, self.cfg, self.dt, self.n_joints
         if not kinematics_current:
             robot.update(q_state)
-        cached_polygon, normals_dt, layout = self._polygon_rows
-        if cached_polygon is not polygon or layout.contacts != contacts:
-            layout = self._layout(tuple(contacts), len(polygon.normals))
-            normals_dt = dt * polygon.normals
-            self._polygon_rows = (polygon, normals_dt, layout)
+        layout = self._last_layout
+        if layout is None or layout.contacts != contacts or layout.n_edges != len(
+                polygon.offsets_m):
+            layout = self._last_layout = self._layout(tuple(contacts), len(polygon.offsets_m))
         com_m = robot.com()
         # Equalities (35), each contact sole's 6D velocity is zero, and the COM Jacobian.
         robot.frame_jacobians(layout.frames, out=layout.jacobians, com=True)
@@ -410,9 +412,17 @@ class QPBuilder:
         # Cost (34): 1/2 ||v_j - v_target||^2 + 1/2 w_b ||v_base||^2, diagonal unless a task
         # couples the coordinates. ``tasks``: (J_task, weight, desired J_task v).
         linear = self._q
-        np.negative(target_velocity, out=linear[6:])
-        # The cost's minimiser: -linear / weights, i.e. the targets (joint weights are 1).
-        self._unconstrained[6:] = target_velocity
+        # Every number of this step's cost, joint box and COM rows, in one compiled pass (what
+        # each means is written out below, where the rows are described).
+        h = self._h
+        box = h[:2 * n]
+        h_com = layout.h_com
+        #: (k,) distance of the COM projection inside each edge line (< 0: outside that edge).
+        self.com_edge_distance_m = edge_distance = self._edge_distance[:len(polygon.offsets_m)]
+        qp_kernels.fill_rows(target_velocity, q_state[7:], dt, self._box_upper, self._box_lower,
+                             self._box_vmax, polygon.normals, polygon.offsets_m, com_m,
+                             com_jacobian, cfg.safety_margin_m, linear, self._unconstrained,
+                             box, layout.G_com, h_com, edge_distance, self._v_lower)
         P, q_cost, tasks = self.P_diagonal, linear, None
         if com_target is not None or swing is not None:
             tasks = []
@@ -431,16 +441,12 @@ class QPBuilder:
                 P += weight * (jacobian.T @ jacobian)
                 q_cost -= weight * (jacobian.T @ desired)
 
-        # Inequalities (36). Joint box: lower <= q + v dt <= upper and |v| <= v_max. A joint
-        # already outside its range must head back in (clipped to v_max so the box is never
-        # empty: (lower - q)/dt <= (upper - q)/dt always).
-        h = self._h
-        angles_over_dt = np.divide(q_state[7:], dt, out=self._angles_over_dt)
-        box = h[:2 * n]
-        np.subtract(self._box_upper, angles_over_dt, out=box[:n])
-        np.subtract(angles_over_dt, self._box_lower, out=box[n:])
-        np.minimum(box, self._box_vmax, out=box)
-        np.maximum(box, self._box_neg_vmax, out=box)
+        # Inequalities (36). Joint box (filled above): lower <= q + v dt <= upper and |v| <=
+        # v_max. A joint already outside its range must head back in (clipped to v_max so the
+        # box is never empty: (lower - q)/dt <= (upper - q)/dt always).
+        # COM rows (filled above), one-step form of eqs. (40)-(41): n_i . (c + J_xy v dt) <=
+        # b_i - d_s, the right-hand side clipped at 0 so that a COM already in the margin band
+        # may not move further out (eqs. 40-41 themselves) and v = 0 stays feasible.
         row = 2 * n
         # A swinging sole must not go below the ground within one period (z + dt Jz v >= 0).
         for side in layout.swinging:
@@ -449,20 +455,9 @@ class QPBuilder:
             np.multiply(jacobian[2], -dt, out=self._G[row])
             h[row] = max(float(position[2]), 0.0)
             row += 1
-        # COM rows, one-step form of eqs. (40)-(41): n_i . (c + J_xy v dt) <= b_i - d_s, the
-        # right-hand side clipped at 0 so that a COM already in the margin band may not move
-        # further out (eqs. 40-41 themselves) and v = 0 stays feasible.
-        np.matmul(normals_dt, jacobian_xy, out=layout.G_com)
-        h_com = layout.h_com
-        #: (k,) distance of the COM projection inside each edge line (< 0: outside that edge).
-        self.com_edge_distance_m = polygon.offsets_m - polygon.normals @ com_m[:2]
-        np.subtract(self.com_edge_distance_m, cfg.safety_margin_m, out=h_com)
-        np.maximum(h_com, 0.0, out=h_com)
-
         structure = None
         if self.P_inverse_diagonal is not None:
-            # The bounds of v: the upper ones are a view of h already (see __init__).
-            np.negative(box[n:], out=self._v_lower[6:])
+            # The bounds of v (filled above): the upper ones are a view of h (see __init__).
             structure = (self._plain_structure(linear, layout) if tasks is None
                          else self._task_structure(linear, layout, tasks))
         return BalanceQP(P, q_cost, layout.A_eq, layout.b_eq, layout.G, layout.h,
@@ -494,11 +489,13 @@ class QPBuilder:
         eq_rows[n_eq:, nv:] = -np.eye(k)
         ineq_rows = np.zeros((len(layout.h_general), size))
         ineq_rows[:, :nv] = layout.G_general
+        eq_rhs = np.zeros(n_eq + k)
+        eq_rhs.flags.writeable = False    # as the plain structure's (one compiled solver)
         unbounded = np.full(k, np.inf)
         none = np.full(k, -1, dtype=np.intp)
         inverse = 1.0 / weights
         return QPStructure(
-            weights, inverse, linear_z, -linear_z * inverse, eq_rows, np.zeros(n_eq + k),
+            weights, inverse, linear_z, -linear_z * inverse, eq_rows, eq_rhs,
             ineq_rows, layout.h_general, np.concatenate([self._v_lower, -unbounded]),
             np.concatenate([self._v_upper, unbounded]),
             np.concatenate([self._upper_row, none]), np.concatenate([self._lower_row, none]),
@@ -626,26 +623,13 @@ def least_norm_solution(A: np.ndarray, b: np.ndarray, inverse_weights: np.ndarra
     coordinate at zero), one step of iterative refinement if the residual is above
     EQUALITY_TOL; None if ``A x = b`` cannot be met. ``b_max``: ``max |b|`` if already known.
     """
-    scaled = A.T * inverse_weights[:, None]
-    schur = A @ scaled
-    lam = _solve_spd(schur, b)
-    if lam is None:
-        return None
-    x = scaled @ lam
-    residual = A @ x
-    residual -= b
-    tolerance = EQUALITY_TOL * (1.0 + (abs(b).max() if b_max is None else b_max))
-    if abs(residual).max() > tolerance:
-        correction = _solve_spd(schur, residual)
-        if correction is None:
-            return None
-        lam -= correction
-        x = scaled @ lam
-        residual = A @ x
-        residual -= b
-        if not abs(residual).max() <= tolerance:   # also catches NaN
-            return None
-    return x
+    A = np.ascontiguousarray(A, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float)
+    b_max = float(abs(b).max()) if b_max is None else b_max
+    x = np.empty(A.shape[1])
+    found = qp_kernels.least_norm_solution(A, b, np.ascontiguousarray(inverse_weights, float),
+                                           EQUALITY_TOL * (1.0 + b_max), x)
+    return x if found else None
 
 
 class _WorkingSetSolver:
@@ -755,33 +739,6 @@ def _active_set(qp: BalanceQP, start: list[int]) -> tuple[np.ndarray, list[int]]
 DUAL_MAX_SOLVES = 12
 
 
-def _dual_line_search(y: np.ndarray, dy: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                      g: np.ndarray, slope0: float, offset: float) -> float:
-    """The step ``t`` in (0, 1) maximising the dual along a Newton direction.
-
-    Along ``lam + t dlam`` the Lagrangian's box minimiser is ``clip(y + t dy)`` and the dual's
-    derivative is ``phi'(t) = g . clip(y + t dy) - offset`` (``g = K' dlam``, ``offset = dlam .
-    r``): piecewise linear and non-increasing (the dual is concave), ``slope0 = phi'(0) > 0``.
-    Its root is found exactly, between the breakpoints where a coordinate meets a bound.
-    """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        to_lower = (lower - y) / dy
-        to_upper = (upper - y) / dy
-    breaks = np.concatenate([to_lower, to_upper])
-    breaks = np.sort(breaks[(breaks > 0.0) & (breaks < 1.0)])
-    t = np.append(breaks, 1.0)
-    z = np.minimum(y + t[:, None] * dy, upper)
-    np.maximum(z, lower, out=z)
-    slopes = z @ g - offset
-    j = int(np.argmax(slopes <= 0.0))        # the first breakpoint past the root
-    t_before, slope_before = (0.0, slope0) if j == 0 else (float(t[j - 1]),
-                                                          float(slopes[j - 1]))
-    t_after, slope_after = float(t[j]), float(slopes[j])
-    if not slope_before > slope_after:       # flat: no better point than t_before
-        return max(t_before, 1e-12)
-    return t_before + (t_after - t_before) * slope_before / (slope_before - slope_after)
-
-
 def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceStep | None:
     """The QP's minimiser from its :class:`QPStructure`, with its optimality certificate; None
     if the iterations do not settle (the caller then uses the generic paths).
@@ -811,109 +768,40 @@ def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceSte
     changed since, one Newton step lands on the optimum.
     """
     s = qp.structure
-    E, e, G, h = s.eq_rows, s.eq_rhs, s.ineq_rows, s.ineq_rhs
-    n_eq, p = E.shape[0], h.shape[0]
-    inverse, lower, upper = s.inverse_weights, s.lower, s.upper
+    n_eq, p = s.eq_rows.shape[0], s.ineq_rhs.shape[0]
     unconstrained = s.unconstrained
     # Relative to the size of the targets, as the generic closed form's test is relative to
     # its right-hand side: the rows are O(1) (m/s or rad/s per unit of z, dt-scaled for the COM
     # rows), so this bounds the residual at EQUALITY_TOL of the velocities' scale.
     tolerance2 = EQUALITY_TOL * EQUALITY_TOL * (1.0 + float(unconstrained @ unconstrained))
-    lam, working = None, []
+    lam, working = _NO_MULTIPLIERS, _NO_ROWS
     if previous is not None and previous.multipliers is not None and previous.n_general == p:
         if previous.multipliers.shape[0] == n_eq + len(previous.working):
-            lam, working = previous.multipliers, list(previous.working)
-    if lam is None:
+            lam, working = previous.multipliers, previous.working_rows
+            if working is None:
+                working = np.asarray(previous.working, dtype=np.int64)
+    if lam.shape[0] != n_eq + working.shape[0]:
         lam = np.zeros(n_eq)
-    K, r = E, e
-    if working:
-        K, r = np.vstack([E, G[working]]), np.concatenate([e, h[working]])
-    eq_rhs_nonzero = not s.eq_rhs_zero and bool(n_eq and e.any())
-    rhs_nonzero = eq_rhs_nonzero or bool(working)
-    scaled = K * inverse      # K diag(1 / weights), shared by every evaluation and Newton step
-
-    def evaluate(lam: np.ndarray):
-        """y(lam), z(lam), the residual K z - r and its squared norm."""
-        y = scaled.T @ lam
-        np.subtract(unconstrained, y, out=y)
-        z = np.minimum(y, upper)
-        np.maximum(z, lower, out=z)
-        residual = K @ z
-        if rhs_nonzero:
-            residual -= r
-        return y, z, residual, float(residual @ residual)
-
-    y, z, residual, error = evaluate(lam)
-    solves = 0
-    for _ in range(3 * DUAL_MAX_SOLVES):
-        if error <= tolerance2:
-            if working:
-                mu = lam[n_eq:]
-                if mu.min() < -MULTIPLIER_TOL:
-                    keep = mu >= -MULTIPLIER_TOL
-                    working = [w for w, k in zip(working, keep.tolist(), strict=True) if k]
-                    lam = np.concatenate([lam[:n_eq], mu[keep]])
-                    K = np.vstack([E, G[working]]) if working else E
-                    r = np.concatenate([e, h[working]]) if working else e
-                    rhs_nonzero = eq_rhs_nonzero or bool(working)
-                    scaled = K * inverse
-                    y, z, residual, error = evaluate(lam)
-                    continue
-            if p:
-                slack = G @ z
-                slack -= h
-                if working:
-                    slack[working] = -np.inf
-                if slack.max() > FEASIBILITY_TOL:
-                    # The violated rows join W with multiplier 0: y and z do not change, the
-                    # residual gains their slacks.
-                    entering = np.flatnonzero(slack > FEASIBILITY_TOL)
-                    working = working + entering.tolist()
-                    lam = np.concatenate([lam, np.zeros(len(entering))])
-                    K, r = np.vstack([E, G[working]]), np.concatenate([e, h[working]])
-                    rhs_nonzero = True
-                    scaled = K * inverse
-                    residual = np.concatenate([residual, slack[entering]])
-                    error = float(residual @ residual)
-                    continue
-            return _structured_step(qp, z, y, lam, working, solves)
-        if solves == DUAL_MAX_SOLVES:
-            return None
-        # Newton: (K diag(free / weights) K') dlam = K z - r. NaN never passes the
-        # ``error <= tolerance2`` test, so a failed solve ends in None after the last iteration.
-        direction = _solve_spd((scaled * (z == y)) @ K.T, residual)
-        solves += 1
-        if direction is None:
-            return None
-        lam_next = lam + direction
-        y_next, z_next, residual_next, error_next = evaluate(lam_next)
-        if error_next > tolerance2 and direction @ residual_next < 0.0:
-            # Past the dual's maximum along the direction: step to that maximum instead.
-            t = _dual_line_search(y, y_next - y, lower, upper, K.T @ direction,
-                                  float(direction @ residual), float(direction @ r))
-            direction *= t
-            lam_next = lam + direction
-            y_next, z_next, residual_next, error_next = evaluate(lam_next)
-        lam, y, z, residual, error = lam_next, y_next, z_next, residual_next, error_next
-    return None
+    size = s.weights.shape[0]
+    z, y = np.empty(size), np.empty(size)
+    lam_out, working_out = np.empty(n_eq + p), np.empty(p, dtype=np.int64)
+    code, n_working, solves = qp_kernels.dual_solve(
+        s.eq_rows, s.eq_rhs, s.ineq_rows, s.ineq_rhs, s.inverse_weights, s.lower, s.upper,
+        unconstrained, lam, working, tolerance2, DUAL_MAX_SOLVES, FEASIBILITY_TOL,
+        MULTIPLIER_TOL, z, y, lam_out, working_out)
+    if code == qp_kernels.DUAL_FAILED:
+        return None
+    working_rows = working_out[:n_working]
+    return BalanceStep(z[:qp.q.shape[0]], False, _DUAL_STATUS[code],
+                       _ActiveRows(s, y, z, working_rows), qp.labels_ineq,
+                       lam_out[:n_eq + n_working], tuple(working_rows.tolist()), p, solves,
+                       working_rows)
 
 
-def _structured_step(qp: BalanceQP, z: np.ndarray, y: np.ndarray, lam: np.ndarray,
-                     working: list[int], solves: int) -> BalanceStep:
-    """The :class:`BalanceStep` of a certified structured solution (see there)."""
-    s = qp.structure
-    clipped = z != y
-    if working:
-        status = "active_set"
-    elif not clipped.any():
-        status = "closed_form"
-    elif s.eq_rows[:, clipped].any():
-        status = "active_set"
-    else:
-        status = "clipped"
-
-    return BalanceStep(z[:qp.q.shape[0]], False, status, _ActiveRows(s, y, z, working),
-                       qp.labels_ineq, lam, tuple(working), s.ineq_rhs.shape[0], solves)
+_DUAL_STATUS = {qp_kernels.DUAL_CLOSED_FORM: "closed_form", qp_kernels.DUAL_CLIPPED: "clipped",
+                qp_kernels.DUAL_ACTIVE_SET: "active_set"}
+_NO_MULTIPLIERS = np.zeros(0)
+_NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
 class _ActiveRows:

@@ -36,6 +36,7 @@ import pinocchio as pin
 
 from .errors import RobotModelError
 from .mapping import CANONICAL_JOINTS
+from .qp_kernels import integrate_configuration
 
 PRESETS = ("nao", "romeo")
 
@@ -319,8 +320,6 @@ class Robot:
         self.model = model
         self._data = model.createData()
         self._batch_data = model.createData()
-        self._base_model = pin.Model()
-        self._base_model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
         self._frame_ids: dict[str, int] = {}
         self._jacobian_rows: dict[int, np.ndarray] = {}
         self._frame_id_tuples: dict[tuple[str, ...], tuple[int, ...]] = {}
@@ -575,13 +574,11 @@ class Robot:
             raise ValueError(f"{self.name}: velocity must have shape ({self.nv},), got {v.shape}")
         if type(q) is not np.ndarray or q.shape != (self.nq,) or q.dtype != np.float64:
             q = self._check_q(q)
-        # Every joint has one coordinate (checked at load) and integrates additively, so only
-        # the free flyer needs Pinocchio, on a model of the free flyer alone (the same
-        # SE(3) integration as on the whole model, without expanding q and v to it).
-        step = v * dt
+        # Every joint has one coordinate (checked at load) and integrates additively; the free
+        # flyer moves by the exponential of its twist, as Pinocchio's integrate does (compiled,
+        # without expanding q and v to the model's coordinates; tests compare the two).
         out = np.empty(self.nq)
-        out[:7] = pin.integrate(self._base_model, q[:7], step[:6])
-        np.add(q[7:], step[6:], out=out[7:])
+        integrate_configuration(q, v, float(dt), out)
         return out
 
     # ----------------------------------------------------------------------------- cached

@@ -48,16 +48,24 @@ import numpy as np
 import pinocchio
 
 from .balance import (
+    EQUALITY_TOL,
     PATHS,
     QPBuilder,
     SupportPolygon,
     SwingTask,
-    least_norm_solution,
     sole_corners_world,
     solve_qp,
     support_polygon,
 )
 from .errors import SessionInputError
+from .qp_kernels import (
+    contact_correction,
+    integrate_configuration,
+    largest_magnitude,
+    point_signed_distance,
+    sole_pose_error,
+    tick_target_velocity,
+)
 
 MODES = ("double", "switch", "single", "walking")
 SIDES = ("left", "right")
@@ -143,14 +151,6 @@ def _yaw(rotation: np.ndarray) -> float:
 def _rotation_error(rotation: np.ndarray, rotation_goal: np.ndarray) -> np.ndarray:
     """World-aligned rotation vector ``(3,)`` taking ``rotation`` to ``rotation_goal``."""
     return pinocchio.log3(rotation_goal @ rotation.T)
-
-
-def _small_rotation_error(rotation: np.ndarray, rotation_goal: np.ndarray) -> np.ndarray:
-    """:func:`_rotation_error` for small errors: the axial vector of the skew part of
-    ``E = rotation_goal rotation^T``, which is ``sin(angle) * axis`` (relative error
-    ``angle^2 / 6``: 2e-7 at a milliradian, the sole errors being far below that)."""
-    E = rotation_goal @ rotation.T
-    return 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
 
 
 def _flat(pose) -> tuple[np.ndarray, np.ndarray]:
@@ -267,28 +267,6 @@ def _tick_targets(frame_times: np.ndarray, targets: np.ndarray, tick_times: np.n
     return values, rates, latest
 
 
-def _error_map_pattern(k: int):
-    """For :meth:`_Contacts._error_map` with ``k`` soles: the constant part of C (the position
-    rows) and where the goal rotations' entries go: ``C[rows, columns] = signs * R_goal.flat[
-    sources]`` (``R_goal`` the ``(k, 3, 3)`` stack)."""
-    template = np.zeros((16 * k, 6 * k))
-    rows, columns, sources, signs = [], [], [], []
-    for i in range(k):
-        for b in range(3):
-            template[16 * i + 4 * b + 3, 6 * i + b] = 1.0   # p_b is H[b, 3]
-        for axis, (m, n) in enumerate(((1, 2), (2, 0), (0, 1))):
-            for c in range(3):
-                # +E_mn / 2 = +R_goal[m, c] R[n, c] / 2 and -E_nm / 2 = -R_goal[n, c] R[m, c] / 2
-                rows += [16 * i + 4 * n + c, 16 * i + 4 * m + c]
-                columns += [6 * i + 3 + axis] * 2
-                sources += [9 * i + 3 * m + c, 9 * i + 3 * n + c]
-                signs += [0.5, -0.5]
-    return template, np.array(rows), np.array(columns), np.array(sources), np.array(signs)
-
-
-_ERROR_MAP_PATTERN = {k: _error_map_pattern(k) for k in (1, 2)}
-
-
 class _Contacts:
     """The soles held fixed, their anchor poses, and the exact projection onto them."""
 
@@ -321,7 +299,9 @@ class _Contacts:
         # Jacobians.
         self._placements = np.zeros((2, 4, 4))
         self._jacobian = np.zeros((12, nv))
-        self._goal: tuple = (None, (), None, None)
+        self._error = np.zeros(12)
+        self._minus_dq = np.zeros(nv)
+        self._goal_cache: tuple = (None, (), None, None)
 
     def set(self, anchors: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
         self.anchors = dict(anchors)
@@ -333,29 +313,16 @@ class _Contacts:
                         for side, (r, p) in self.anchors.items()}
         self.polygon = self.polygon.transformed(rotation_z[:2, :2], translation[:2])
 
-    def _error_map(self, sides: tuple[str, ...], anchors: dict):
-        """``(C, d)`` with ``errors = placements.reshape(-1) @ C + d`` (cached for one anchor
-        set): the soles' pose errors as an affine map of their ``(k, 4, 4)`` homogeneous
-        placements ``[R p; 0 1]``.
-
-        Per sole the error is ``p - p_goal`` (m), then minus the axial vector of the skew part
-        of ``E = R_goal R^T`` (rad, :func:`_small_rotation_error`): ``(E12 - E21, E20 - E02,
-        E01 - E10) / 2`` with ``E_mn = sum_c R_goal[m, c] R[n, c]``, linear in R.
-        """
-        cached_anchors, cached_sides, matrix, offset = self._goal
+    def _goal(self, sides: tuple[str, ...], anchors: dict):
+        """The goal poses of ``sides`` as arrays ``(k, 3, 3)``, ``(k, 3)`` (cached for one
+        anchor set)."""
+        cached_anchors, cached_sides, rotations, positions = self._goal_cache
         if cached_anchors is anchors and cached_sides == sides:
-            return matrix, offset
-        k = len(sides)
-        template, rows, columns, sources, signs = _ERROR_MAP_PATTERN[k]
-        goal_rotations = np.array([anchors[side][0] for side in sides]).reshape(9 * k)
-        matrix = template.copy()
-        matrix[rows, columns] = signs * goal_rotations[sources]
-        offset = np.zeros((k, 6))
-        offset[:, :3] = [anchors[side][1] for side in sides]
-        np.negative(offset, out=offset)
-        offset = offset.reshape(6 * k)
-        self._goal = (anchors, sides, matrix, offset)
-        return matrix, offset
+            return rotations, positions
+        rotations = np.array([anchors[side][0] for side in sides], dtype=float)
+        positions = np.array([anchors[side][1] for side in sides], dtype=float)
+        self._goal_cache = (anchors, sides, rotations, positions)
+        return rotations, positions
 
     def project(self, q: np.ndarray, check: bool = True, sides: tuple[str, ...] | None = None,
                 anchors: dict | None = None, trigger: float = PROJECTION_TOL) -> np.ndarray:
@@ -376,7 +343,7 @@ class _Contacts:
         #: The last call left the soles within PROJECTION_TOL of their anchors.
         self.corrected = False
         if sides and check:
-            error_matrix, error_offset = self._error_map(sides, anchors)
+            goal_rotations, goal_positions = self._goal(sides, anchors)
             frames = self._frames if len(sides) == 2 else self._side_frames[sides]
         soles = self._frames
         for iteration in range(PROJECTION_MAX_ITER + 1):
@@ -387,31 +354,26 @@ class _Contacts:
             # Only the sole frames are read until the next update (the loop reads nothing
             # else), and the COM only at the result.
             robot.update(q, soles, com=False)
-            placements = robot.frame_placements(frames, out=self._placements[:len(sides)])
-            error = placements.reshape(16 * len(sides)) @ error_matrix
-            error += error_offset
-            largest = float(abs(error).max())
+            k = len(sides)
+            placements = robot.frame_placements(frames, out=self._placements[:k])
+            largest = sole_pose_error(placements, goal_rotations, goal_positions,
+                                      self._error[:6 * k])
             self.corrected = largest < PROJECTION_TOL
             if (self.corrected or (iteration == 0 and largest < trigger)
                     or iteration == PROJECTION_MAX_ITER):
                 robot.update_com()
                 return q
-            jacobian = robot.frame_jacobians(frames, out=self._jacobian[:6 * len(sides)])
+            jacobian = robot.frame_jacobians(frames, out=self._jacobian[:6 * k])
             # The correction is dq with J dq = -error; solved for -dq (J (-dq) = error), then
             # integrated backwards, which is the same step without negating the error.
-            angles = q[7:]
-            minus_dq = None
-            if np.maximum(angles - self._at_upper, self._at_lower - angles).max() >= 0.0:
-                at_limit = (angles >= self._at_upper) | (angles <= self._at_lower)
-                inverse = self.inverse_weights.copy()
-                inverse[6:][at_limit] = 0.0
-                minus_dq = least_norm_solution(jacobian, error, inverse, largest)
-            if minus_dq is None:
-                minus_dq = least_norm_solution(jacobian, error, self.inverse_weights, largest)
-            if minus_dq is None:
+            if not contact_correction(jacobian, self._error[:6 * k],
+                                      EQUALITY_TOL * (1.0 + largest), q[7:], self._at_upper,
+                                      self._at_lower, self.inverse_weights, self._minus_dq):
                 robot.update_com()
                 return q
-            q = robot.integrate(q, minus_dq, -1.0)
+            corrected_q = np.empty_like(q)
+            integrate_configuration(q, self._minus_dq, -1.0, corrected_q)
+            q = corrected_q
         return q   # not reached: the last iteration returns above
 
 
@@ -641,7 +603,6 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
     elapsed = 0.0
     clock = time.perf_counter
     target_velocity = np.empty(n_joints)
-    held_velocity = np.empty(n_joints)
 
     # Python scalars per tick (cheaper to read and compare than numpy scalars).
     tick_t, asked_list = tick_times.tolist(), tick_asked.tolist()
@@ -672,7 +633,8 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
                 state = _DOUBLE
             elif (math.dist(com_xy, com_goal) <= cfg.com_shift_tolerance_m
                   or (math.dist(com_xy, com_previous) < SHIFT_STALL_M
-                      and float(foot_polygon.signed_distance(com_xy))
+                      and point_signed_distance(foot_polygon.vertices_m, foot_polygon.normals,
+                                                foot_polygon.offsets_m, com_xy[0], com_xy[1])
                       >= cfg.safety_margin_m + SHIFT_STALL_M)):
                 # Over the support foot, or as far as the joint limits let it go while safely
                 # inside the foot's polygon.
@@ -705,22 +667,13 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
                 state = _DOUBLE
 
         # ---- targets of this tick: target velocity = d/dt target + gain (target - q)
-        np.subtract(tick_values[k], angles, out=target_velocity)
-        target_velocity *= gain
-        target_velocity += tick_rates[k]
-        if state == _SHIFT or state == _LAND:
-            # The legs do only what the COM shift or the landing needs.
-            target_velocity[leg_mask] = 0.0
-        elif not legs_free_list[k] or state == _WALK:
-            np.subtract(leg_hold, angles, out=held_velocity)
-            held_velocity *= gain
-            np.copyto(target_velocity, held_velocity, where=leg_mask)
-        else:
-            np.copyto(leg_hold, tick_values[k], where=leg_mask)
-        if state == _WALK:
-            np.subtract(arm_hold, angles, out=held_velocity)
-            held_velocity *= gain
-            np.copyto(target_velocity, held_velocity, where=arm_mask)
+        # The legs do only what the COM shift or the landing needs, or hold their pose (not
+        # imitated, or walking), or follow the targets (which then become the pose held).
+        leg_rule = (1 if state == _SHIFT or state == _LAND
+                    else 2 if not legs_free_list[k] or state == _WALK else 0)
+        tick_target_velocity(tick_values[k], tick_rates[k], angles, gain, leg_rule,
+                             state == _WALK, leg_mask, leg_hold, arm_mask, arm_hold,
+                             target_velocity)
 
         swing = None
         if state == _LAND:
@@ -742,7 +695,7 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
 
         # Sole drift is second order in the chain's motion, ~(|v_chain| dt)^2 * leg length:
         # below 1e-14 m when |v_chain| dt < 1e-7; then only the kinematics are updated.
-        moved_chain = abs(v[chain]).max() * dt > 1e-7
+        moved_chain = largest_magnitude(v, chain) * dt > 1e-7
 
         # ---- what the frames within this period need: q and the COM follow v for
         # tau = t_frame - t (assembled after the loop)

@@ -1,0 +1,541 @@
+"""Compiled inner loops of the balance stage (numba): the structured dual solver, the rows the
+builder fills at every step, and the contact projection's arithmetic.
+
+Why compiled: each balancer step works on a handful of arrays of 30 entries or so, and every
+numpy call on arrays that small costs about a microsecond of interpreter and dispatch overhead,
+against a few nanoseconds of arithmetic. The step used to make about a hundred such calls; here
+the same algorithms run as loops in machine code. The maths is that of :mod:`imitate_eval.
+balance` (the docstrings there derive it); this module holds only the arithmetic, on plain
+float64 arrays, no Pinocchio objects. Functions are compiled on first use and cached beside the
+package (``cache=True``), so a later process loads them in well under a second.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Return codes of :func:`dual_solve`.
+DUAL_FAILED, DUAL_CLOSED_FORM, DUAL_CLIPPED, DUAL_ACTIVE_SET = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _cholesky_solve(M, rhs, out):
+    """``out = M^-1 rhs`` for a symmetric positive definite ``(m, m)`` M by its Cholesky
+    factorisation (a copy of M is factored); False if a pivot is not positive (or NaN), the
+    test LAPACK's dpotrf makes."""
+    m = M.shape[0]
+    L = np.empty((m, m))
+    for j in range(m):
+        s = M[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = M[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    for i in range(m):           # L w = rhs
+        t = rhs[i]
+        for k in range(i):
+            t -= L[i, k] * out[k]
+        out[i] = t / L[i, i]
+    for i in range(m - 1, -1, -1):   # L' out = w
+        t = out[i]
+        for k in range(i + 1, m):
+            t -= L[k, i] * out[k]
+        out[i] = t / L[i, i]
+    return True
+
+
+@njit(cache=True)
+def solve_spd(M, rhs, out):
+    """``out = M^-1 rhs`` for a symmetric positive semidefinite M, with a tiny ridge
+    (1e-12 of the mean diagonal) if M is singular; False if even that fails."""
+    if _cholesky_solve(M, rhs, out):
+        return True
+    m = M.shape[0]
+    trace = 0.0
+    for i in range(m):
+        trace += M[i, i]
+    ridge = 1e-12 * max(trace / m, 1e-300)
+    R = M.copy()
+    for i in range(m):
+        R[i, i] += ridge
+    return _cholesky_solve(R, rhs, out)
+
+
+@njit(cache=True)
+def _gram(scaled, A, m):
+    """The symmetric ``(m, m)`` matrix ``scaled[:m] A[:m]'`` (``scaled`` = A with its columns
+    weighted: a Schur complement ``A W A'``)."""
+    n = A.shape[1]
+    out = np.empty((m, m))
+    for i in range(m):
+        for k in range(i + 1):
+            s = 0.0
+            for j in range(n):
+                s += scaled[i, j] * A[k, j]
+            out[i, k] = s
+            out[k, i] = s
+    return out
+
+
+@njit(cache=True)
+def _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam, y, z, residual):
+    """``y = unconstrained - diag(inverse) K[:m]' lam``, ``z = clip(y)``, ``residual = K[:m] z -
+    r[:m]``; returns ``|residual|^2``."""
+    n = y.shape[0]
+    for j in range(n):
+        y[j] = unconstrained[j]
+    for i in range(m):
+        li = lam[i]
+        if li != 0.0:
+            for j in range(n):
+                y[j] -= K[i, j] * inverse[j] * li
+    for j in range(n):
+        zj = min(y[j], upper[j])
+        z[j] = max(zj, lower[j])
+    error = 0.0
+    for i in range(m):
+        s = 0.0
+        for j in range(n):
+            s += K[i, j] * z[j]
+        s -= r[i]
+        residual[i] = s
+        error += s * s
+    return error
+
+
+@njit(cache=True)
+def _line_search(y, dy, lower, upper, g, slope0, offset):
+    """The step t in (0, 1] maximising the dual along a Newton direction (see
+    ``balance._dual_line_search``, of which this is the compiled form)."""
+    n = y.shape[0]
+    breaks = np.empty(2 * n + 1)
+    count = 0
+    for j in range(n):
+        if dy[j] != 0.0:
+            for bound in (lower[j], upper[j]):
+                t = (bound - y[j]) / dy[j]
+                if t > 0.0 and t < 1.0:
+                    breaks[count] = t
+                    count += 1
+    breaks[:count] = np.sort(breaks[:count])
+    breaks[count] = 1.0
+    t_before, slope_before = 0.0, slope0
+    for b in range(count + 1):
+        t = breaks[b]
+        slope = -offset
+        for j in range(n):
+            zj = max(min(y[j] + t * dy[j], upper[j]), lower[j])
+            slope += zj * g[j]
+        if slope <= 0.0:
+            if not slope_before > slope:     # flat: no better point than t_before
+                return max(t_before, 1e-12)
+            return t_before + (t - t_before) * slope_before / (slope_before - slope)
+        t_before, slope_before = t, slope
+    # The slope is still positive at t = 1: not reached from the solver, which searches only
+    # when the slope at 1 is negative (up to rounding, which this covers): the full step.
+    return 1.0
+
+
+@njit(cache=True)
+def dual_solve(E, e, G, h, inverse, lower, upper, unconstrained, lam_start, working_start,
+               tolerance2, max_solves, feasibility_tol, multiplier_tol, z, y, lam_out,
+               working_out):
+    """The structured dual active set of ``balance._solve_structured``.
+
+    Inputs: the structure's equality rows ``E`` ``(n_eq, n)`` and right-hand side ``e``, the
+    general inequality rows ``G`` ``(p, n)``, ``h``; the cost's inverse weights, the bounds and
+    the cost's own minimiser; the starting multipliers ``lam_start`` ``(n_eq + w,)`` and
+    working set ``working_start`` ``(w,)``; the squared residual tolerance and the budget of
+    Schur solves. Outputs: ``z`` and ``y`` ``(n,)``; ``lam_out`` ``(n_eq + p,)`` and
+    ``working_out`` ``(p,)`` hold the final multipliers and working set in their first entries.
+
+    Returns ``(code, n_working, solves)``: ``code`` one of DUAL_* (FAILED: the caller falls
+    back to the generic paths).
+    """
+    n_eq, n = E.shape
+    p = h.shape[0]
+    m_max = n_eq + p
+    K = np.empty((m_max, n))
+    r = np.empty(m_max)
+    K[:n_eq] = E
+    r[:n_eq] = e
+    lam = np.zeros(m_max)
+    working = np.empty(p, dtype=np.int64)
+    w = working_start.shape[0]
+    for i in range(n_eq + w):
+        lam[i] = lam_start[i]
+    for i in range(w):
+        row = working_start[i]
+        working[i] = row
+        K[n_eq + i] = G[row]
+        r[n_eq + i] = h[row]
+    m = n_eq + w
+
+    residual = np.empty(m_max)
+    y_next = np.empty(n)
+    z_next = np.empty(n)
+    residual_next = np.empty(m_max)
+    lam_next = np.empty(m_max)
+    direction = np.empty(m_max)
+    scaled_free = np.empty((m_max, n))
+    slack = np.empty(p)
+    in_working = np.zeros(p, dtype=np.bool_)
+    for i in range(w):
+        in_working[working[i]] = True
+
+    error = _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam, y, z, residual)
+    solves = 0
+    for _ in range(3 * max_solves):
+        if error <= tolerance2:
+            if w > 0:
+                mu_min = lam[n_eq]
+                for i in range(1, w):
+                    mu_min = min(mu_min, lam[n_eq + i])
+                if mu_min < -multiplier_tol:
+                    # Rows with a negative multiplier leave the working set.
+                    kept = 0
+                    for i in range(w):
+                        if lam[n_eq + i] >= -multiplier_tol:
+                            working[kept] = working[i]
+                            lam[n_eq + kept] = lam[n_eq + i]
+                            K[n_eq + kept] = K[n_eq + i]
+                            r[n_eq + kept] = r[n_eq + i]
+                            kept += 1
+                        else:
+                            in_working[working[i]] = False
+                    w = kept
+                    m = n_eq + w
+                    error = _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam, y,
+                                      z, residual)
+                    continue
+            if p > 0:
+                worst = -np.inf
+                for i in range(p):
+                    if in_working[i]:
+                        slack[i] = -np.inf
+                        continue
+                    s = -h[i]
+                    for j in range(n):
+                        s += G[i, j] * z[j]
+                    slack[i] = s
+                    worst = max(worst, s)
+                if worst > feasibility_tol:
+                    # The violated rows join the working set with multiplier 0: y and z do not
+                    # change, the residual gains their slacks.
+                    for i in range(p):
+                        if slack[i] > feasibility_tol:
+                            working[w] = i
+                            in_working[i] = True
+                            K[m] = G[i]
+                            r[m] = h[i]
+                            lam[m] = 0.0
+                            residual[m] = slack[i]
+                            error += slack[i] * slack[i]
+                            w += 1
+                            m += 1
+                    continue
+            for i in range(m):
+                lam_out[i] = lam[i]
+            for i in range(w):
+                working_out[i] = working[i]
+            if w > 0:
+                return DUAL_ACTIVE_SET, w, solves
+            clipped_any, coupled = False, False
+            for j in range(n):
+                if z[j] != y[j]:
+                    clipped_any = True
+                    for i in range(n_eq):
+                        if E[i, j] != 0.0:
+                            coupled = True
+                            break
+            if not clipped_any:
+                return DUAL_CLOSED_FORM, w, solves
+            return (DUAL_ACTIVE_SET if coupled else DUAL_CLIPPED), w, solves
+        if solves == max_solves:
+            return DUAL_FAILED, w, solves
+        # Newton: (K diag(free / weights) K') dlam = K z - r.
+        for i in range(m):
+            for j in range(n):
+                scaled_free[i, j] = K[i, j] * inverse[j] if z[j] == y[j] else 0.0
+        solved = solve_spd(_gram(scaled_free, K, m), residual[:m], direction[:m])
+        solves += 1
+        if not solved:
+            return DUAL_FAILED, w, solves
+        for i in range(m):
+            lam_next[i] = lam[i] + direction[i]
+        error_next = _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam_next,
+                               y_next, z_next, residual_next)
+        along = 0.0
+        for i in range(m):
+            along += direction[i] * residual_next[i]
+        if error_next > tolerance2 and along < 0.0:
+            # Past the dual's maximum along the direction: step to that maximum instead.
+            g = np.zeros(n)
+            for i in range(m):
+                for j in range(n):
+                    g[j] += K[i, j] * direction[i]
+            slope0, offset = 0.0, 0.0
+            for i in range(m):
+                slope0 += direction[i] * residual[i]
+                offset += direction[i] * r[i]
+            t = _line_search(y, y_next - y, lower, upper, g, slope0, offset)
+            for i in range(m):
+                direction[i] *= t
+                lam_next[i] = lam[i] + direction[i]
+            error_next = _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam_next,
+                                   y_next, z_next, residual_next)
+        for i in range(m):
+            lam[i] = lam_next[i]
+            residual[i] = residual_next[i]
+        for j in range(n):
+            y[j] = y_next[j]
+            z[j] = z_next[j]
+        error = error_next
+    return DUAL_FAILED, w, solves
+
+
+# ---------------------------------------------------------------------------- the QP's rows
+
+
+@njit(cache=True)
+def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, normals, offsets,
+              com, com_jacobian, margin, linear, unconstrained, box, G_com, h_com,
+              edge_distance, v_lower):
+    """The numbers of ``balance.QPBuilder.build`` that change at every step, in one pass.
+
+    Cost: ``linear[6:] = -target``, ``unconstrained[6:] = target``. Joint box ``box`` ``(2 n,)``:
+    ``(upper + tol)/dt - q/dt`` then ``q/dt - (lower - tol)/dt``, each clipped to ``[-v_max,
+    v_max]`` (``box_vmax`` ``(2 n,)``); ``v_lower[6:]`` is minus the second half. COM rows:
+    ``G_com = dt normals J_xy``, ``edge_distance = offsets - normals c_xy`` and ``h_com =
+    max(edge_distance - margin, 0)``.
+    """
+    n = angles.shape[0]
+    nv = com_jacobian.shape[1]
+    for j in range(n):
+        linear[6 + j] = -target_velocity[j]
+        unconstrained[6 + j] = target_velocity[j]
+        over_dt = angles[j] / dt
+        upper = min(box_upper[j] - over_dt, box_vmax[j])
+        box[j] = max(upper, -box_vmax[j])
+        lower = min(over_dt - box_lower[j], box_vmax[n + j])
+        lower = max(lower, -box_vmax[n + j])
+        box[n + j] = lower
+        v_lower[6 + j] = -lower
+    for i in range(normals.shape[0]):
+        a, b = dt * normals[i, 0], dt * normals[i, 1]
+        for j in range(nv):
+            G_com[i, j] = a * com_jacobian[0, j] + b * com_jacobian[1, j]
+        distance = offsets[i] - (normals[i, 0] * com[0] + normals[i, 1] * com[1])
+        edge_distance[i] = distance
+        h_com[i] = max(distance - margin, 0.0)
+
+
+# ------------------------------------------------------------------ integration on the robot
+
+
+@njit(cache=True)
+def integrate_configuration(q, v, dt, out):
+    """``out = q (+) v dt`` for a free-flyer base (``q[:7]`` = position, quaternion x y z w;
+    ``v[:6]`` = linear, angular velocity in the base frame) and additive joints.
+
+    The base moves by the exponential of the twist, ``M1 = M0 exp6(v dt)`` (the free flyer's
+    integration in Pinocchio): rotation ``R0 exp3(w)``, position ``p0 + R0 V(w) u`` with ``V =
+    I + (1 - cos t)/t^2 [w] + (t - sin t)/t^3 [w]^2``, ``t = |w|``; the quaternion is that of
+    ``R0 exp3(w)``, normalised, with the sign that keeps it nearest ``q``'s.
+    """
+    ux, uy, uz = v[0] * dt, v[1] * dt, v[2] * dt
+    wx, wy, wz = v[3] * dt, v[4] * dt, v[5] * dt
+    t2 = wx * wx + wy * wy + wz * wz
+    t = np.sqrt(t2)
+    if t < 1e-4:
+        # Taylor series to the fourth order: errors below 1e-18 for t < 1e-4.
+        a = 0.5 - t2 / 24.0
+        b = 1.0 / 6.0 - t2 / 120.0
+        half_cos = 1.0 - t2 / 8.0 + t2 * t2 / 384.0
+        half_sinc = 0.5 - t2 / 48.0 + t2 * t2 / 3840.0
+    else:
+        a = (1.0 - np.cos(t)) / t2
+        b = (t - np.sin(t)) / (t2 * t)
+        half_cos = np.cos(0.5 * t)
+        half_sinc = np.sin(0.5 * t) / t
+    # V u = u + a (w x u) + b (w x (w x u))
+    cx, cy, cz = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
+    ccx, ccy, ccz = wy * cz - wz * cy, wz * cx - wx * cz, wx * cy - wy * cx
+    dx, dy, dz = ux + a * cx + b * ccx, uy + a * cy + b * ccy, uz + a * cz + b * ccz
+    x0, y0, z0, w0 = q[3], q[4], q[5], q[6]
+    # R0 d by the quaternion: d + 2 w0 (r x d) + 2 r x (r x d), r = (x0, y0, z0).
+    rx, ry, rz = y0 * dz - z0 * dy, z0 * dx - x0 * dz, x0 * dy - y0 * dx
+    rrx, rry, rrz = y0 * rz - z0 * ry, z0 * rx - x0 * rz, x0 * ry - y0 * rx
+    out[0] = q[0] + dx + 2.0 * (w0 * rx + rrx)
+    out[1] = q[1] + dy + 2.0 * (w0 * ry + rry)
+    out[2] = q[2] + dz + 2.0 * (w0 * rz + rrz)
+    # q0 * (cos(t/2), sin(t/2) w / t)
+    sx, sy, sz, sw = half_sinc * wx, half_sinc * wy, half_sinc * wz, half_cos
+    qx = w0 * sx + x0 * sw + y0 * sz - z0 * sy
+    qy = w0 * sy - x0 * sz + y0 * sw + z0 * sx
+    qz = w0 * sz + x0 * sy - y0 * sx + z0 * sw
+    qw = w0 * sw - x0 * sx - y0 * sy - z0 * sz
+    # The sign nearer the start (q and -q are the same rotation), as Pinocchio chooses it: the
+    # quaternion moves continuously.
+    norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if qx * x0 + qy * y0 + qz * z0 + qw * w0 < 0.0:
+        norm = -norm
+    out[3], out[4], out[5], out[6] = qx / norm, qy / norm, qz / norm, qw / norm
+    for j in range(7, q.shape[0]):
+        out[j] = q[j] + v[j - 1] * dt
+
+
+# -------------------------------------------------------------------- the contact projection
+
+
+@njit(cache=True)
+def sole_pose_error(placements, goal_rotations, goal_positions, error):
+    """The soles' pose errors ``error`` ``(6 k,)`` from their ``(k, 4, 4)`` placements ``[R p;
+    0 1]`` and goal poses ``(k, 3, 3)``, ``(k, 3)``; returns ``max |error|``.
+
+    Per sole: ``p - p_goal`` (m), then ``(E12 - E21, E20 - E02, E01 - E10) / 2`` with ``E =
+    R_goal R'`` (rad): minus the axial vector of E's skew part, which is ``sin(angle) axis`` of
+    the rotation from R to R_goal (relative error ``angle^2 / 6`` against the exact rotation
+    vector: 2e-7 at a milliradian, the sole errors being far below that).
+    """
+    largest = 0.0
+    for s in range(placements.shape[0]):
+        for a in range(3):
+            e = placements[s, a, 3] - goal_positions[s, a]
+            error[6 * s + a] = e
+            largest = max(largest, abs(e))
+        for axis in range(3):
+            m, n = (axis + 1) % 3, (axis + 2) % 3
+            e_mn, e_nm = 0.0, 0.0
+            for c in range(3):
+                e_mn += goal_rotations[s, m, c] * placements[s, n, c]
+                e_nm += goal_rotations[s, n, c] * placements[s, m, c]
+            e = 0.5 * (e_mn - e_nm)
+            error[6 * s + 3 + axis] = e
+            largest = max(largest, abs(e))
+    return largest
+
+
+@njit(cache=True)
+def least_norm_solution(A, b, inverse_weights, tolerance, out):
+    """``out`` = the minimiser of ``1/2 sum x_i^2 / inverse_weights_i`` subject to ``A x = b``:
+    ``W A' (A W A')^-1 b``, ``W = diag(inverse_weights)`` (see ``balance.least_norm_solution``),
+    with one step of iterative refinement if ``max |A x - b|`` exceeds ``tolerance``. False if
+    ``A x = b`` cannot be met."""
+    m, n = A.shape
+    scaled = np.empty((m, n))
+    for i in range(m):
+        for j in range(n):
+            scaled[i, j] = A[i, j] * inverse_weights[j]
+    schur = _gram(scaled, A, m)
+    lam = np.empty(m)
+    if not solve_spd(schur, b, lam):
+        return False
+    residual = np.empty(m)
+    for attempt in range(2):
+        for j in range(n):
+            s = 0.0
+            for i in range(m):
+                s += scaled[i, j] * lam[i]
+            out[j] = s
+        worst = 0.0
+        for i in range(m):
+            s = -b[i]
+            for j in range(n):
+                s += A[i, j] * out[j]
+            residual[i] = s
+            worst = max(worst, abs(s))
+        if worst <= tolerance:       # NaN fails this test
+            return True
+        if attempt == 1:
+            return False
+        correction = np.empty(m)
+        if not solve_spd(schur, residual, correction):
+            return False
+        for i in range(m):
+            lam[i] -= correction[i]
+    return False
+
+
+@njit(cache=True)
+def contact_correction(jacobian, error, tolerance, angles, at_upper, at_lower, inverse_weights,
+                       out):
+    """The Gauss-Newton correction ``out = -dq`` of the contact projection (``J (-dq) =
+    error``, weighted least norm), with the joints at a limit (``angles >= at_upper`` or ``<=
+    at_lower``) held still, unless the soles cannot be closed without them (``tolerance``: as
+    for :func:`least_norm_solution`). False if no correction solves the equations."""
+    n = angles.shape[0]
+    held = False
+    for j in range(n):
+        if angles[j] >= at_upper[j] or angles[j] <= at_lower[j]:
+            held = True
+            break
+    if held:
+        inverse = inverse_weights.copy()
+        for j in range(n):
+            if angles[j] >= at_upper[j] or angles[j] <= at_lower[j]:
+                inverse[6 + j] = 0.0
+        if least_norm_solution(jacobian, error, inverse, tolerance, out):
+            return True
+    return least_norm_solution(jacobian, error, inverse_weights, tolerance, out)
+
+
+# ------------------------------------------------------------------------ the simulation loop
+
+
+@njit(cache=True)
+def tick_target_velocity(values, rates, angles, gain, leg_rule, arms_held, is_leg, leg_hold,
+                         is_arm, arm_hold, out):
+    """The joints' target velocities of one balancer tick, ``out`` ``(n,)``: the target's rate
+    plus the feedback ``gain (target - q)``; then the legs by ``leg_rule`` (0: as the targets,
+    which also become ``leg_hold``; 1: zero, they do only what the tasks need; 2: held,
+    ``gain (leg_hold - q)``) and, with ``arms_held``, the arms held at ``arm_hold``.
+    """
+    for j in range(angles.shape[0]):
+        if is_leg[j] and leg_rule != 0:
+            out[j] = 0.0 if leg_rule == 1 else gain * (leg_hold[j] - angles[j])
+        elif is_arm[j] and arms_held:
+            out[j] = gain * (arm_hold[j] - angles[j])
+        else:
+            out[j] = gain * (values[j] - angles[j]) + rates[j]
+            if is_leg[j]:
+                leg_hold[j] = values[j]
+
+
+@njit(cache=True)
+def largest_magnitude(values, index):
+    """``max |values[index]|`` (0 for an empty index)."""
+    largest = 0.0
+    for i in index:
+        largest = max(largest, abs(values[i]))
+    return largest
+
+
+@njit(cache=True)
+def point_signed_distance(vertices, normals, offsets, x, y):
+    """Signed distance of the point (x, y) to a convex polygon's boundary, > 0 inside (the
+    scalar form of ``SupportPolygon.signed_distance``): inside, the least slack of the edge
+    lines; outside, the distance to the nearest edge segment."""
+    k = offsets.shape[0]
+    inside = np.inf
+    for i in range(k):
+        inside = min(inside, offsets[i] - (normals[i, 0] * x + normals[i, 1] * y))
+    if inside >= 0.0:
+        return inside
+    nearest = np.inf
+    for i in range(k):
+        ax, ay = vertices[i, 0], vertices[i, 1]
+        j = (i + 1) % k
+        bx, by = vertices[j, 0] - ax, vertices[j, 1] - ay
+        t = ((x - ax) * bx + (y - ay) * by) / (bx * bx + by * by)
+        t = min(max(t, 0.0), 1.0)
+        nearest = min(nearest, np.hypot(x - ax - t * bx, y - ay - t * by))
+    return -nearest

@@ -1,0 +1,84 @@
+"""The compiled kernels of the balance stage against independent references: numpy forms of
+the same definitions, hand calculations, and the library functions they stand in for."""
+
+import numpy as np
+import pytest
+
+from imitate_eval import qp_kernels
+from imitate_eval.balance import SupportPolygon
+
+
+def test_point_signed_distance_is_the_polygons_signed_distance():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        polygon = SupportPolygon.from_points(rng.normal(0.0, 0.1, (8, 2)))
+        points = rng.normal(0.0, 0.2, (200, 2))
+        expected = polygon.signed_distance(points)
+        got = [qp_kernels.point_signed_distance(polygon.vertices_m, polygon.normals,
+                                                polygon.offsets_m, x, y) for x, y in points]
+        assert got == pytest.approx(expected, abs=1e-15)
+        assert (expected > 0).any() and (expected < 0).any()   # both branches were taken
+
+
+def test_point_signed_distance_by_hand():
+    # The unit square: 0.25 inside from its nearest edge at (0.25, 0.5); outside beyond the
+    # corner (2, 2) the distance is to the corner (1, 1): sqrt(2).
+    square = SupportPolygon.from_points(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float))
+    args = (square.vertices_m, square.normals, square.offsets_m)
+    assert qp_kernels.point_signed_distance(*args, 0.25, 0.5) == pytest.approx(0.25)
+    assert qp_kernels.point_signed_distance(*args, 2.0, 2.0) == pytest.approx(-np.sqrt(2.0))
+
+
+def test_tick_target_velocity_by_rule():
+    # Joints: leg, leg, arm, head. values - q = (1, 2, 3, 4), rates (10, 20, 30, 40), gain 2.
+    angles = np.zeros(4)
+    values, rates = np.array([1.0, 2.0, 3.0, 4.0]), np.array([10.0, 20.0, 30.0, 40.0])
+    is_leg = np.array([True, True, False, False])
+    is_arm = np.array([False, False, True, False])
+    arm_hold = np.array([0.0, 0.0, -1.0, 0.0])
+    out = np.empty(4)
+
+    def run(leg_rule, arms_held, leg_hold):
+        qp_kernels.tick_target_velocity(values, rates, angles, 2.0, leg_rule, arms_held,
+                                        is_leg, leg_hold, is_arm, arm_hold, out)
+        return out.tolist()
+
+    hold = np.array([0.5, -0.5, 9.0, 9.0])
+    assert run(0, False, hold) == [12.0, 24.0, 36.0, 48.0]   # all follow: gain e + rate
+    assert hold.tolist() == [1.0, 2.0, 9.0, 9.0]             # the legs' pose held from now on
+    hold = np.array([0.5, -0.5, 9.0, 9.0])
+    assert run(1, False, hold) == [0.0, 0.0, 36.0, 48.0]     # legs left to the tasks
+    assert run(2, True, hold) == [1.0, -1.0, -2.0, 48.0]     # legs and arms held, head follows
+    assert hold.tolist() == [0.5, -0.5, 9.0, 9.0]
+
+
+def test_least_norm_solution_reports_failure_and_refines():
+    A = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0]])
+    b = np.array([1.0, 2.0])
+    out = np.empty(3)
+    assert qp_kernels.least_norm_solution(A, b, np.ones(3), 1e-12, out)
+    assert out == pytest.approx(np.linalg.pinv(A) @ b, abs=1e-14)
+    # A zero inverse weight holds that coordinate at zero.
+    assert qp_kernels.least_norm_solution(A, b, np.array([1.0, 0.0, 1.0]), 1e-12, out)
+    assert out == pytest.approx([1.0, 0.0, 2.0], abs=1e-14)
+    # Contradictory rows (x0 = 1, x0 = 2) cannot be met, ridge or not.
+    assert not qp_kernels.least_norm_solution(np.array([[1.0, 0.0], [1.0, 0.0]]),
+                                              np.array([1.0, 2.0]), np.ones(2), 1e-9,
+                                              np.empty(2))
+
+
+def test_solve_spd_against_numpy_and_on_a_singular_matrix():
+    rng = np.random.default_rng(1)
+    for m in (1, 3, 12, 20):
+        B = rng.normal(size=(m, m + 2))
+        M, rhs = B @ B.T, rng.normal(size=m)
+        out = np.empty(m)
+        assert qp_kernels.solve_spd(M, rhs, out)
+        assert out == pytest.approx(np.linalg.solve(M, rhs), rel=1e-9, abs=1e-12)
+    # Rank one: the ridge makes it solvable; a consistent right-hand side is then met.
+    u = np.array([1.0, 2.0])
+    out = np.empty(2)
+    assert qp_kernels.solve_spd(np.outer(u, u), 3.0 * u, out)
+    assert np.outer(u, u) @ out == pytest.approx(3.0 * u, rel=1e-6)
+    # Not positive semidefinite: fails.
+    assert not qp_kernels.solve_spd(-np.eye(2), np.ones(2), out)
