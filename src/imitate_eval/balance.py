@@ -419,10 +419,11 @@ class QPBuilder:
         h_com = layout.h_com
         #: (k,) distance of the COM projection inside each edge line (< 0: outside that edge).
         self.com_edge_distance_m = edge_distance = self._edge_distance[:len(polygon.offsets_m)]
-        qp_kernels.fill_rows(target_velocity, q_state[7:], dt, self._box_upper, self._box_lower,
-                             self._box_vmax, polygon.normals, polygon.offsets_m, com_m,
-                             com_jacobian, cfg.safety_margin_m, linear, self._unconstrained,
-                             box, layout.G_com, h_com, edge_distance, self._v_lower)
+        #: The least of them: the COM projection is inside the polygon iff it is >= 0.
+        self.com_inside_distance_m = qp_kernels.fill_rows(
+            target_velocity, q_state[7:], dt, self._box_upper, self._box_lower, self._box_vmax,
+            polygon.normals, polygon.offsets_m, com_m, com_jacobian, cfg.safety_margin_m, linear,
+            self._unconstrained, box, layout.G_com, h_com, edge_distance, self._v_lower)
         P, q_cost, tasks = self.P_diagonal, linear, None
         if com_target is not None or swing is not None:
             tasks = []
@@ -765,15 +766,11 @@ def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceSte
     from one bound to the other) is cut back by an exact line search. W changes as in an active
     set method: rows with a negative multiplier leave, violated rows enter. The ``previous``
     step's multipliers and working set are the starting point; when the active set has not
-    changed since, one Newton step lands on the optimum.
+    changed since, one Newton step lands on the optimum. The iterations run compiled
+    (:func:`imitate_eval.qp_kernels.dual_solve`); this function prepares and reads them.
     """
     s = qp.structure
     n_eq, p = s.eq_rows.shape[0], s.ineq_rhs.shape[0]
-    unconstrained = s.unconstrained
-    # Relative to the size of the targets, as the generic closed form's test is relative to
-    # its right-hand side: the rows are O(1) (m/s or rad/s per unit of z, dt-scaled for the COM
-    # rows), so this bounds the residual at EQUALITY_TOL of the velocities' scale.
-    tolerance2 = EQUALITY_TOL * EQUALITY_TOL * (1.0 + float(unconstrained @ unconstrained))
     lam, working = _NO_MULTIPLIERS, _NO_ROWS
     if previous is not None and previous.multipliers is not None and previous.n_general == p:
         if previous.multipliers.shape[0] == n_eq + len(previous.working):
@@ -785,9 +782,13 @@ def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceSte
     size = s.weights.shape[0]
     z, y = np.empty(size), np.empty(size)
     lam_out, working_out = np.empty(n_eq + p), np.empty(p, dtype=np.int64)
+    # The residual tolerance is relative to the size of the targets, as the generic closed
+    # form's test is relative to its right-hand side: the rows are O(1) (m/s or rad/s per unit
+    # of z, dt-scaled for the COM rows), so this bounds the residual at EQUALITY_TOL of the
+    # velocities' scale.
     code, n_working, solves = qp_kernels.dual_solve(
         s.eq_rows, s.eq_rhs, s.ineq_rows, s.ineq_rhs, s.inverse_weights, s.lower, s.upper,
-        unconstrained, lam, working, tolerance2, DUAL_MAX_SOLVES, FEASIBILITY_TOL,
+        s.unconstrained, lam, working, EQUALITY_TOL, DUAL_MAX_SOLVES, FEASIBILITY_TOL,
         MULTIPLIER_TOL, z, y, lam_out, working_out)
     if code == qp_kernels.DUAL_FAILED:
         return None

@@ -146,15 +146,16 @@ def _line_search(y, dy, lower, upper, g, slope0, offset):
 
 @njit(cache=True)
 def dual_solve(E, e, G, h, inverse, lower, upper, unconstrained, lam_start, working_start,
-               tolerance2, max_solves, feasibility_tol, multiplier_tol, z, y, lam_out,
+               equality_tol, max_solves, feasibility_tol, multiplier_tol, z, y, lam_out,
                working_out):
     """The structured dual active set of ``balance._solve_structured``.
 
     Inputs: the structure's equality rows ``E`` ``(n_eq, n)`` and right-hand side ``e``, the
     general inequality rows ``G`` ``(p, n)``, ``h``; the cost's inverse weights, the bounds and
     the cost's own minimiser; the starting multipliers ``lam_start`` ``(n_eq + w,)`` and
-    working set ``working_start`` ``(w,)``; the squared residual tolerance and the budget of
-    Schur solves. Outputs: ``z`` and ``y`` ``(n,)``; ``lam_out`` ``(n_eq + p,)`` and
+    working set ``working_start`` ``(w,)``; the residual tolerance, relative to the size of
+    the targets (``|K z - r| <= equality_tol (1 + |unconstrained|)``), and the budget of Schur
+    solves. Outputs: ``z`` and ``y`` ``(n,)``; ``lam_out`` ``(n_eq + p,)`` and
     ``working_out`` ``(p,)`` hold the final multipliers and working set in their first entries.
 
     Returns ``(code, n_working, solves)``: ``code`` one of DUAL_* (FAILED: the caller falls
@@ -163,6 +164,10 @@ def dual_solve(E, e, G, h, inverse, lower, upper, unconstrained, lam_start, work
     n_eq, n = E.shape
     p = h.shape[0]
     m_max = n_eq + p
+    size2 = 0.0
+    for j in range(n):
+        size2 += unconstrained[j] * unconstrained[j]
+    tolerance2 = equality_tol * equality_tol * (1.0 + size2)
     K = np.empty((m_max, n))
     r = np.empty(m_max)
     K[:n_eq] = E
@@ -315,7 +320,7 @@ def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, norma
     ``(upper + tol)/dt - q/dt`` then ``q/dt - (lower - tol)/dt``, each clipped to ``[-v_max,
     v_max]`` (``box_vmax`` ``(2 n,)``); ``v_lower[6:]`` is minus the second half. COM rows:
     ``G_com = dt normals J_xy``, ``edge_distance = offsets - normals c_xy`` and ``h_com =
-    max(edge_distance - margin, 0)``.
+    max(edge_distance - margin, 0)``. Returns the least edge distance.
     """
     n = angles.shape[0]
     nv = com_jacobian.shape[1]
@@ -329,6 +334,7 @@ def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, norma
         lower = max(lower, -box_vmax[n + j])
         box[n + j] = lower
         v_lower[6 + j] = -lower
+    least = np.inf
     for i in range(normals.shape[0]):
         a, b = dt * normals[i, 0], dt * normals[i, 1]
         for j in range(nv):
@@ -336,6 +342,8 @@ def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, norma
         distance = offsets[i] - (normals[i, 0] * com[0] + normals[i, 1] * com[1])
         edge_distance[i] = distance
         h_com[i] = max(distance - margin, 0.0)
+        least = min(least, distance)
+    return least
 
 
 # ------------------------------------------------------------------ integration on the robot

@@ -686,7 +686,7 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
                    com_target=com_goal if state == _SHIFT else None, swing=swing,
                    kinematics_current=True)
         # Inside iff every half-plane holds (exact; the distance itself is computed at the end).
-        if builder.com_edge_distance_m.min() < 0.0:
+        if builder.com_inside_distance_m < 0.0:
             outside_steps += 1
         step = solve_qp(qp, frame=tick_frame_numbers[k], time_s=t, previous=step)
         paths[step.status if step.status in paths else "clarabel"] += 1
@@ -737,16 +737,14 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
     mode_names = np.array([_MODE_OF_STATE[s] for s in range(len(_MODE_OF_STATE))], dtype=object)
     out_mode = mode_names[states]
     out_support = np.empty(n, dtype=object)
-    # Exact signed distances, one vectorised call per distinct polygon.
+    # Exact signed distances (compiled, per frame: a walk makes a new polygon at every tick).
     out_margin = np.empty(n)
-    by_polygon: dict[int, list[int]] = {}
+    com_x, com_y = out_com[:, 0].tolist(), out_com[:, 1].tolist()
     for i, tick in enumerate(frame_tick.tolist()):
         sides, _, polygon = tick_contacts[tick]
         out_support[i] = "both" if len(sides) == 2 else sides[0]
-        by_polygon.setdefault(id(polygon), []).append(i)
-    for rows in by_polygon.values():
-        polygon = tick_contacts[frame_tick[rows[0]]][2]
-        out_margin[rows] = polygon.signed_distance(out_com[rows, :2])
+        out_margin[i] = point_signed_distance(polygon.vertices_m, polygon.normals,
+                                              polygon.offsets_m, com_x[i], com_y[i])
     yaw = _base_yaw(out_q)
     c0, s0 = math.cos(start_ground[2]), math.sin(start_ground[2])
     dx, dy = out_q[:, 0] - start_ground[0], out_q[:, 1] - start_ground[1]
