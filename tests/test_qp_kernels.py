@@ -82,3 +82,43 @@ def test_solve_spd_against_numpy_and_on_a_singular_matrix():
     assert np.outer(u, u) @ out == pytest.approx(3.0 * u, rel=1e-6)
     # Not positive semidefinite: fails.
     assert not qp_kernels.solve_spd(-np.eye(2), np.ones(2), out)
+
+
+def test_warm_up_compiles_every_signature_the_simulation_uses():
+    # In a fresh interpreter (nothing compiled by other tests): after warm_up, simulating two
+    # shipped sessions that go through every mode (shift, single support, landing, walking,
+    # the noisy input's clipped and active-set steps) compiles nothing more, so no timed step
+    # includes a compilation.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = f"""
+import numba
+from imitate_eval import qp_kernels
+from imitate_eval.config import Config
+from imitate_eval.ingest import read_session
+from imitate_eval.pipeline import run_pipeline
+from imitate_eval.robot import load_robot
+
+qp_kernels.warm_up()
+kernels = {{name: value for name, value in vars(qp_kernels).items()
+           if isinstance(value, numba.core.registry.CPUDispatcher)}}
+before = {{name: len(kernel.signatures) for name, kernel in kernels.items()}}
+robot = load_robot("nao")
+modes = set()
+for stem in ("experiment1_average", "walk_tall"):
+    result = run_pipeline(read_session(r"{root}/datasets/synthetic/" + stem + ".parquet"),
+                          robot, Config())
+    modes |= set(result.simulation.mode.tolist())
+after = {{name: len(kernel.signatures) for name, kernel in kernels.items()}}
+assert modes == {{"double", "switch", "single", "walking"}}, modes
+new = {{name: after[name] - before[name] for name in kernels if after[name] != before[name]}}
+assert not new, new
+print(sorted(kernels))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "dual_solve" in done.stdout and "contact_correction" in done.stdout

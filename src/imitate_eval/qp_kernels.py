@@ -113,8 +113,13 @@ def _evaluate(K, r, m, inverse, unconstrained, lower, upper, lam, y, z, residual
 
 @njit(cache=True)
 def _line_search(y, dy, lower, upper, g, slope0, offset):
-    """The step t in (0, 1] maximising the dual along a Newton direction (see
-    ``balance._dual_line_search``, of which this is the compiled form)."""
+    """The step t in (0, 1] maximising the dual along a Newton direction.
+
+    Along ``lam + t dlam`` the Lagrangian's box minimiser is ``clip(y + t dy)`` and the dual's
+    derivative is ``phi'(t) = g . clip(y + t dy) - offset`` (``g = K' dlam``, ``offset = dlam .
+    r``): piecewise linear and non-increasing (the dual is concave), ``slope0 = phi'(0) > 0``.
+    Its root is found exactly, between the breakpoints where a coordinate meets a bound.
+    """
     n = y.shape[0]
     breaks = np.empty(2 * n + 1)
     count = 0
@@ -547,3 +552,46 @@ def point_signed_distance(vertices, normals, offsets, x, y):
         t = min(max(t, 0.0), 1.0)
         nearest = min(nearest, np.hypot(x - ax - t * bx, y - ay - t * by))
     return -nearest
+
+
+# ------------------------------------------------------------------------------- warming up
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile every kernel (or load it from numba's cache) for the argument types the
+    balancer passes, on tiny inputs: the simulation calls this before its timed loop, so that
+    no step's measured time includes a compilation. Once per process.
+
+    The types: C-contiguous float64 arrays (the equality rows' right-hand side read-only, as
+    the builder keeps it), int64 index arrays, bool masks, float and int scalars.
+    """
+    global _warm
+    if _warm:
+        return
+    zeros = np.zeros
+    n, nv, nq = 1, 7, 8
+    readonly_rhs = zeros(1)
+    readonly_rhs.flags.writeable = False
+    dual_solve(np.ones((1, nv)), readonly_rhs, np.ones((1, nv)), zeros(1), np.ones(nv),
+               np.full(nv, -1.0), np.ones(nv), zeros(nv), zeros(1), zeros(0, dtype=np.int64),
+               1e-9, 1, 1e-10, 1e-9, zeros(nv), zeros(nv), zeros(2), zeros(1, dtype=np.int64))
+    fill_rows(zeros(n), zeros(n), 0.02, zeros(n), zeros(n), zeros(2 * n), zeros((3, 2)),
+              zeros(3), zeros(3), zeros((3, nv)), 0.01, zeros(nv), zeros(nv), zeros(2 * n),
+              zeros((3, nv)), zeros(3), zeros(3), zeros(nv))
+    q = zeros(nq)
+    q[6] = 1.0
+    integrate_configuration(q, zeros(nv), 0.02, zeros(nq))
+    placements = np.tile(np.eye(4), (1, 1, 1))
+    sole_pose_error(placements, np.tile(np.eye(3), (1, 1, 1)), zeros((1, 3)), zeros(6))
+    contact_correction(np.eye(6, nv), zeros(6), 1e-9, zeros(n), np.ones(n), -np.ones(n),
+                       np.ones(nv), zeros(nv))
+    least_norm_solution(np.eye(6, nv), zeros(6), np.ones(nv), 1e-9, zeros(nv))
+    mask = zeros(n, dtype=np.bool_)
+    tick_target_velocity(zeros(n), zeros(n), zeros(n), 1.0, 0, False, mask, zeros(n), mask,
+                         zeros(n), zeros(n))
+    largest_magnitude(zeros(nv), zeros(1, dtype=np.intp))
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    point_signed_distance(square, square, zeros(4), 0.5, 0.5)
+    _warm = True

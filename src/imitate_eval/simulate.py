@@ -65,6 +65,7 @@ from .qp_kernels import (
     point_signed_distance,
     sole_pose_error,
     tick_target_velocity,
+    warm_up,
 )
 
 MODES = ("double", "switch", "single", "walking")
@@ -564,6 +565,7 @@ def _simulate(robot, mapping, plan, config, *, frame_times=None,
         rotation_s, position_s = contacts.anchors[side]
         home_offset[other] = rotation_s.T @ (contacts.anchors[other][1] - position_s)
     builder = QPBuilder(robot, cfg)
+    warm_up()    # compiled before the loop: no step's time includes a compilation
     # Velocity coordinates that move a sole: the floating base and the leg chains.
     chain = np.zeros(6 + n_joints, dtype=bool)
     for side in SIDES:
