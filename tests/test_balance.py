@@ -555,3 +555,15 @@ def test_step_dual_and_active_rows_by_hand():
     assert step.v == pytest.approx([0.5, 1.5], abs=1e-12)
     assert step.status == "active_set" and step.active == ("cap",)
     assert step.dual == pytest.approx([-0.5, 2.0], abs=1e-12)
+
+
+def test_wrong_shapes_are_rejected_before_the_compiled_code(nao):
+    from imitate_eval.balance import least_norm_solution
+
+    q = nao.configuration(nao.initial_joint_angles())
+    nao.update(q)
+    polygon = support_polygon(nao, ("left", "right"), "fsr")
+    with pytest.raises(ValueError, match="target velocity"):
+        build_qp(nao, q, np.zeros(nao.n_joints - 1), ("left", "right"), polygon, CFG)
+    with pytest.raises(ValueError, match="do not fit"):
+        least_norm_solution(np.ones((2, 3)), np.ones(2), np.ones(2))

@@ -52,7 +52,7 @@ def test_tick_target_velocity_by_rule():
     assert hold.tolist() == [0.5, -0.5, 9.0, 9.0]
 
 
-def test_least_norm_solution_reports_failure_and_refines():
+def test_least_norm_solution_weights_and_failure():
     A = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0]])
     b = np.array([1.0, 2.0])
     out = np.empty(3)
@@ -122,3 +122,84 @@ print(sorted(kernels))
                           timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "dual_solve" in done.stdout and "contact_correction" in done.stdout
+
+
+def test_fill_rows_against_the_numpy_formulas():
+    rng = np.random.default_rng(3)
+    n, nv, k, dt, margin = 5, 11, 4, 0.02, 0.01
+    for _ in range(20):
+        target, angles = rng.normal(size=n), rng.normal(size=n)
+        box_upper, box_lower = rng.normal(size=n) / dt, rng.normal(size=n) / dt
+        box_vmax = rng.uniform(0.5, 5.0, 2 * n)
+        normals = rng.normal(size=(k, 2))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        offsets, com = rng.normal(0.0, 0.05, k), rng.normal(0.0, 0.05, 3)
+        com_jacobian = rng.normal(size=(3, nv))
+        linear, unconstrained, v_lower = np.full(nv, 7.0), np.full(nv, 7.0), np.full(nv, 7.0)
+        box, G_com, h_com, edge = np.empty(2 * n), np.empty((k, nv)), np.empty(k), np.empty(k)
+        least = qp_kernels.fill_rows(target, angles, dt, box_upper, box_lower, box_vmax,
+                                     normals, offsets, com, com_jacobian, margin, linear,
+                                     unconstrained, box, G_com, h_com, edge, v_lower)
+        expected_box = np.clip(np.concatenate([box_upper - angles / dt,
+                                               angles / dt - box_lower]), -box_vmax, box_vmax)
+        expected_edge = offsets - normals @ com[:2]
+        assert box == pytest.approx(expected_box, abs=1e-12)
+        assert linear[6:] == pytest.approx(-target) and unconstrained[6:] == pytest.approx(target)
+        assert (linear[:6] == 7.0).all() and (v_lower[:6] == 7.0).all()   # the base untouched
+        assert v_lower[6:] == pytest.approx(-expected_box[n:])
+        assert G_com == pytest.approx(dt * normals @ com_jacobian[:2], abs=1e-14)
+        assert edge == pytest.approx(expected_edge, abs=1e-15)
+        assert h_com == pytest.approx(np.maximum(expected_edge - margin, 0.0), abs=1e-15)
+        assert least == edge.min()   # the least of the distances it wrote
+
+
+def test_contact_correction_holds_joints_at_their_limits_unless_it_cannot():
+    from imitate_eval.balance import least_norm_solution
+
+    rng = np.random.default_rng(5)
+    m, n = 4, 6                     # 4 equations, 6 joints behind a 6-coordinate base
+    jacobian = np.hstack([np.zeros((m, 6)), rng.normal(size=(m, n))])
+    error = rng.normal(size=m)
+    weights = np.ones(6 + n)
+    at_upper, at_lower = np.full(n, 1.0), np.full(n, -1.0)
+    out = np.empty(6 + n)
+    # Joint 2 at its upper limit: the correction is the least-norm one with joint 2 held.
+    angles = np.zeros(n)
+    angles[2] = 1.0
+    assert qp_kernels.contact_correction(jacobian, error, 1e-9, angles, at_upper, at_lower,
+                                         weights, out)
+    held = weights.copy()
+    held[6 + 2] = 0.0
+    assert out == pytest.approx(least_norm_solution(jacobian, error, held), abs=1e-12)
+    assert out[6 + 2] == 0.0
+    # Three joints held leave three for four equations: it cannot close them so, and falls
+    # back to moving every joint.
+    angles[[0, 1]] = -1.0
+    assert qp_kernels.contact_correction(jacobian, error, 1e-9, angles, at_upper, at_lower,
+                                         weights, out)
+    assert out == pytest.approx(least_norm_solution(jacobian, error, weights), abs=1e-12)
+    assert jacobian @ out == pytest.approx(error, abs=1e-12)
+
+
+def test_nan_is_kept_not_dropped():
+    nan = np.nan
+    assert np.isnan(qp_kernels.largest_magnitude(np.array([1.0, nan, 2.0]),
+                                                 np.array([0, 1, 2])))
+    assert qp_kernels.largest_magnitude(np.array([1.0, -3.0]), np.zeros(0, dtype=np.intp)) == 0
+    placements = np.tile(np.eye(4), (1, 1, 1))
+    placements[0, 1, 3] = nan
+    error = np.empty(6)
+    assert np.isnan(qp_kernels.sole_pose_error(placements, np.tile(np.eye(3), (1, 1, 1)),
+                                               np.zeros((1, 3)), error))
+    square = SupportPolygon.from_points(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float))
+    args = (square.vertices_m, square.normals, square.offsets_m)
+    assert np.isnan(qp_kernels.point_signed_distance(*args, nan, 0.5))
+
+
+def test_line_search_flat_and_full_step_branches():
+    # A flat dual (the slope never changes, here -1 from the start): no better point than the
+    # start, returned as the smallest step.
+    args = (np.zeros(1), np.zeros(1), -np.ones(1), np.ones(1), np.zeros(1))
+    assert qp_kernels._line_search(*args, -1.0, 1.0) == 1e-12
+    # The slope still positive at t = 1 (rounding in the caller's test): the full step.
+    assert qp_kernels._line_search(*args, 1.0, -1.0) == 1.0

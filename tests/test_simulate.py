@@ -7,6 +7,8 @@ against Clarabel on the QP of the final state (optimality of a constrained postu
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -362,24 +364,69 @@ def test_an_empty_session_gives_an_empty_result(nao):
 # --------------------------------------------------------------------------- the fast paths
 
 
+def _free_flyer_step_extended(q_base, twist):
+    """The free flyer moved by the exponential of ``twist`` (6,), in extended precision
+    (np.longdouble), from the textbook formulas: Rodrigues' rotation, the left Jacobian V, the
+    quaternion product; each coefficient by its series below 1e-3 rad (many terms) and in
+    closed form above. A reference for rounding, independent of the kernel's float64 code."""
+    ld = np.longdouble
+    p0, (x, y, z, w) = q_base[:3].astype(ld), q_base[3:7].astype(ld)
+    u, omega = twist[:3].astype(ld), twist[3:].astype(ld)
+    t = np.sqrt(omega @ omega)
+    if t < 1e-3:
+        t2 = t * t
+        a = sum((-t2) ** k / ld(math.factorial(2 * k + 2)) for k in range(6))
+        b = sum((-t2) ** k / ld(math.factorial(2 * k + 3)) for k in range(6))
+        half_sinc = sum((-t2 / 4) ** k / ld(math.factorial(2 * k + 1)) for k in range(6)) / 2
+    else:
+        half_sinc = np.sin(t / 2) / t
+        a, b = 2 * half_sinc * half_sinc, (t - np.sin(t)) / t ** 3   # 1 - cos t = 2 sin^2
+    half_cos = np.cos(t / 2)
+    skew = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]],
+                     [-omega[1], omega[0], 0]], dtype=ld)
+    V = np.eye(3, dtype=ld) + a * skew + b * (skew @ skew)
+    R0 = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    sx, sy, sz = half_sinc * omega
+    quaternion = np.array([w * sx + x * half_cos + y * sz - z * sy,
+                           w * sy - x * sz + y * half_cos + z * sx,
+                           w * sz + x * sy - y * sx + z * half_cos,
+                           w * half_cos - x * sx - y * sy - z * sz])
+    quaternion /= np.sqrt(quaternion @ quaternion)
+    if quaternion @ np.array([x, y, z, w]) < 0:
+        quaternion = -quaternion
+    return np.concatenate([p0 + R0 @ (V @ u), quaternion])
+
+
 def test_integration_matches_pinocchio_on_the_whole_model(nao):
     # robot.integrate integrates the free flyer alone (the joints add up), by its own
-    # exponential map: the same numbers as Pinocchio's integrate of the full model (mimic
-    # joints expanded).
+    # exponential map: Pinocchio's integrate of the full model (mimic joints expanded) for the
+    # formulas, and an extended-precision evaluation for the rounding. Turns per step from
+    # 1e-7 to 6 rad, log-uniform: the series form below 1e-4, the closed form above, beyond pi
+    # (the quaternion's sign); the balancer's are 1e-5 to 1e-2.
     import pinocchio
 
-    # Large turns (beyond pi: the quaternion's sign) and the balancer's tiny ones (the series
-    # form of the exponential, below 1e-4 rad per step).
     rng = np.random.default_rng(0)
-    for scale in [3.0] * 50 + [1e-3] * 50:
+    for turn in 10.0 ** rng.uniform(-7.0, np.log10(6.0), 300):
         q = nao.configuration(rng.uniform(nao.lower_rad, nao.upper_rad), rng.normal(size=3),
                               pinocchio.rpy.rpyToMatrix(*rng.normal(size=3)))
-        v = rng.normal(0.0, scale, nao.nv)
-        dt = float(rng.uniform(0.0, 1.0 if scale > 1.0 else 0.02))
+        v = rng.normal(0.0, 1.0, nao.nv)
+        v[3:6] *= turn / np.linalg.norm(v[3:6])    # rad per unit of time
+        dt = float(rng.uniform(0.001, 1.0))
+        v /= dt
+        got = nao.integrate(q, v, dt)
         full = pinocchio.integrate(nao.model, nao.full_configuration(q),
                                    nao.velocity_map @ (v * dt))
-        expected = np.concatenate([full[:7], q[7:] + v[6:] * dt])
-        assert nao.integrate(q, v, dt) == pytest.approx(expected, abs=1e-15)
+        assert got[7:] == pytest.approx(q[7:] + v[6:] * dt, abs=1e-15)
+        # Pinocchio's closed form of (1 - cos t) / t^2 loses up to eps / t of the displacement
+        # to cancellation (8e-15 seen at 1.7e-2 rad), hence a looser tolerance for it ...
+        assert got[:7] == pytest.approx(full[:7], abs=1e-12)
+        # ... and a tight one against the extended-precision reference.
+        reference = _free_flyer_step_extended(q[:7], v[:6] * dt).astype(float)
+        # A few units in the last place of the position's and the displacement's size.
+        scale = 1.0 + np.abs(q[:3]).max() + np.linalg.norm(v[:3] * dt)
+        assert got[:7] == pytest.approx(reference, abs=1e-15 * scale)
 
 
 def test_a_partial_update_leaves_the_soles_and_the_com_as_a_full_one(nao):

@@ -178,9 +178,7 @@ class QPStructure:
     nv + k``; ``eq_rows`` ``(n_eq + k, n)``; ``ineq_rows`` ``(p, n)``, which are the rows
     ``G[n_box:]`` of the BalanceQP; ``upper_row`` / ``lower_row`` ``(n,)`` name the BalanceQP's G
     row of each coordinate's bound (-1: none). ``unconstrained`` ``(n,)`` is the cost's own
-    minimiser ``-linear / weights`` (the target velocities, 0 for the base). ``eq_rhs_zero``:
-    ``eq_rhs`` is known to be zero (the builder's always is), which spares the solver a
-    subtraction.
+    minimiser ``-linear / weights`` (the target velocities, 0 for the base).
     """
 
     weights: np.ndarray
@@ -196,7 +194,6 @@ class QPStructure:
     upper_row: np.ndarray
     lower_row: np.ndarray
     n_box: int
-    eq_rhs_zero: bool = False
 
 
 @dataclass
@@ -394,6 +391,10 @@ class QPBuilder:
               kinematics_current: bool = False) -> BalanceQP:
         """The QP at ``q_state``; arguments as for :func:`build_qp`."""
         robot, cfg, dt, n = self.robot, self.cfg, self.dt, self.n_joints
+        # The compiled pass below reads these by index, unchecked.
+        if target_velocity.shape != (n,) or q_state.shape != (robot.nq,):
+            raise ValueError(f"target velocity must have shape ({n},) and the configuration "
+                             f"({robot.nq},), got {target_velocity.shape} and {q_state.shape}")
         if not kinematics_current:
             robot.update(q_state)
         layout = self._last_layout
@@ -417,7 +418,8 @@ class QPBuilder:
         h = self._h
         box = h[:2 * n]
         h_com = layout.h_com
-        #: (k,) distance of the COM projection inside each edge line (< 0: outside that edge).
+        #: (k,) distance of the COM projection inside each edge line (< 0: outside that edge);
+        #: a buffer, overwritten by the next build.
         self.com_edge_distance_m = edge_distance = self._edge_distance[:len(polygon.offsets_m)]
         #: The least of them: the COM projection is inside the polygon iff it is >= 0.
         self.com_inside_distance_m = qp_kernels.fill_rows(
@@ -470,7 +472,7 @@ class QPBuilder:
         return QPStructure(self._weights, self.P_inverse_diagonal, linear, self._unconstrained,
                            layout.A_eq, layout.b_eq, layout.G_general, layout.h_general,
                            self._v_lower, self._v_upper, self._upper_row, self._lower_row,
-                           2 * self.n_joints, True)
+                           2 * self.n_joints)
 
     def _task_structure(self, linear: np.ndarray, layout: _Layout,
                         tasks: list) -> QPStructure:
@@ -500,7 +502,7 @@ class QPBuilder:
             ineq_rows, layout.h_general, np.concatenate([self._v_lower, -unbounded]),
             np.concatenate([self._v_upper, unbounded]),
             np.concatenate([self._upper_row, none]), np.concatenate([self._lower_row, none]),
-            2 * self.n_joints, True)
+            2 * self.n_joints)
 
 
 def build_qp(robot, q_state: np.ndarray, target_velocity: np.ndarray, contacts: tuple[str, ...],
@@ -626,10 +628,14 @@ def least_norm_solution(A: np.ndarray, b: np.ndarray, inverse_weights: np.ndarra
     """
     A = np.ascontiguousarray(A, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
+    inverse_weights = np.ascontiguousarray(inverse_weights, dtype=float)
+    if A.ndim != 2 or b.shape != (A.shape[0],) or inverse_weights.shape != (A.shape[1],):
+        raise ValueError(f"least_norm_solution: A {A.shape}, b {b.shape} and inverse_weights "
+                         f"{inverse_weights.shape} do not fit")
     b_max = float(abs(b).max()) if b_max is None else b_max
     x = np.empty(A.shape[1])
-    found = qp_kernels.least_norm_solution(A, b, np.ascontiguousarray(inverse_weights, float),
-                                           EQUALITY_TOL * (1.0 + b_max), x)
+    found = qp_kernels.least_norm_solution(A, b, inverse_weights, EQUALITY_TOL * (1.0 + b_max),
+                                           x)
     return x if found else None
 
 
@@ -771,6 +777,13 @@ def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceSte
     """
     s = qp.structure
     n_eq, p = s.eq_rows.shape[0], s.ineq_rhs.shape[0]
+    size = s.weights.shape[0]
+    # The compiled solver reads these by index, unchecked.
+    if (s.eq_rows.shape != (n_eq, size) or s.eq_rhs.shape != (n_eq,)
+            or s.ineq_rows.shape != (p, size) or s.inverse_weights.shape != (size,)
+            or s.lower.shape != (size,) or s.upper.shape != (size,)
+            or s.unconstrained.shape != (size,)):
+        raise ValueError("QPStructure: the shapes of its rows, bounds and weights do not fit")
     lam, working = _NO_MULTIPLIERS, _NO_ROWS
     if previous is not None and previous.multipliers is not None and previous.n_general == p:
         if previous.multipliers.shape[0] == n_eq + len(previous.working):
@@ -779,7 +792,6 @@ def _solve_structured(qp: BalanceQP, previous: BalanceStep | None) -> BalanceSte
                 working = np.asarray(previous.working, dtype=np.int64)
     if lam.shape[0] != n_eq + working.shape[0]:
         lam = np.zeros(n_eq)
-    size = s.weights.shape[0]
     z, y = np.empty(size), np.empty(size)
     lam_out, working_out = np.empty(n_eq + p), np.empty(p, dtype=np.int64)
     # The residual tolerance is relative to the size of the targets, as the generic closed

@@ -19,6 +19,22 @@ from numba import njit
 DUAL_FAILED, DUAL_CLOSED_FORM, DUAL_CLIPPED, DUAL_ACTIVE_SET = 0, 1, 2, 3
 
 
+# Python's (and numba's) max(a, b) drops a NaN in b; these keep it, so that a NaN anywhere in
+# the inputs shows in the result (and fails the tests made on it) instead of vanishing.
+@njit(cache=True)
+def _max_keep_nan(a, b):
+    if a != a or b != b:
+        return np.nan
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _min_keep_nan(a, b):
+    if a != a or b != b:
+        return np.nan
+    return b if b < a else a
+
+
 @njit(cache=True)
 def _cholesky_solve(M, rhs, out):
     """``out = M^-1 rhs`` for a symmetric positive definite ``(m, m)`` M by its Cholesky
@@ -208,7 +224,7 @@ def dual_solve(E, e, G, h, inverse, lower, upper, unconstrained, lam_start, work
             if w > 0:
                 mu_min = lam[n_eq]
                 for i in range(1, w):
-                    mu_min = min(mu_min, lam[n_eq + i])
+                    mu_min = _min_keep_nan(mu_min, lam[n_eq + i])
                 if mu_min < -multiplier_tol:
                     # Rows with a negative multiplier leave the working set.
                     kept = 0
@@ -236,12 +252,13 @@ def dual_solve(E, e, G, h, inverse, lower, upper, unconstrained, lam_start, work
                     for j in range(n):
                         s += G[i, j] * z[j]
                     slack[i] = s
-                    worst = max(worst, s)
-                if worst > feasibility_tol:
+                    worst = _max_keep_nan(worst, s)
+                if not worst <= feasibility_tol:
                     # The violated rows join the working set with multiplier 0: y and z do not
-                    # change, the residual gains their slacks.
+                    # change, the residual gains their slacks. (A NaN row joins too: the
+                    # residual is then NaN, which no certificate accepts.)
                     for i in range(p):
-                        if slack[i] > feasibility_tol:
+                        if not slack[i] <= feasibility_tol:
                             working[w] = i
                             in_working[i] = True
                             K[m] = G[i]
@@ -325,7 +342,7 @@ def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, norma
     ``(upper + tol)/dt - q/dt`` then ``q/dt - (lower - tol)/dt``, each clipped to ``[-v_max,
     v_max]`` (``box_vmax`` ``(2 n,)``); ``v_lower[6:]`` is minus the second half. COM rows:
     ``G_com = dt normals J_xy``, ``edge_distance = offsets - normals c_xy`` and ``h_com =
-    max(edge_distance - margin, 0)``. Returns the least edge distance.
+    max(edge_distance - margin, 0)``. Returns the least edge distance (NaN for a NaN COM).
     """
     n = angles.shape[0]
     nv = com_jacobian.shape[1]
@@ -347,7 +364,7 @@ def fill_rows(target_velocity, angles, dt, box_upper, box_lower, box_vmax, norma
         distance = offsets[i] - (normals[i, 0] * com[0] + normals[i, 1] * com[1])
         edge_distance[i] = distance
         h_com[i] = max(distance - margin, 0.0)
-        least = min(least, distance)
+        least = _min_keep_nan(least, distance)
     return least
 
 
@@ -369,16 +386,20 @@ def integrate_configuration(q, v, dt, out):
     t2 = wx * wx + wy * wy + wz * wz
     t = np.sqrt(t2)
     if t < 1e-4:
-        # Taylor series to the fourth order: errors below 1e-18 for t < 1e-4.
-        a = 0.5 - t2 / 24.0
-        b = 1.0 / 6.0 - t2 / 120.0
-        half_cos = 1.0 - t2 / 8.0 + t2 * t2 / 384.0
-        half_sinc = 0.5 - t2 / 48.0 + t2 * t2 / 3840.0
+        # Series (the closed forms are 0/0 at t = 0): the first term left out is below 1e-27.
+        t4 = t2 * t2
+        a = 0.5 - t2 / 24.0 + t4 / 720.0
+        b = 1.0 / 6.0 - t2 / 120.0 + t4 / 5040.0
+        half_cos = 1.0 - t2 / 8.0 + t4 / 384.0
+        half_sinc = 0.5 - t2 / 48.0 + t4 / 3840.0
     else:
-        a = (1.0 - np.cos(t)) / t2
-        b = (t - np.sin(t)) / (t2 * t)
-        half_cos = np.cos(0.5 * t)
         half_sinc = np.sin(0.5 * t) / t
+        half_cos = np.cos(0.5 * t)
+        # 1 - cos t = 2 sin^2(t/2): without the cancellation of 1 - cos t, which would cost
+        # eps / t of the displacement. That of t - sin t costs only about eps of it (b
+        # multiplies a term of order t^2).
+        a = 2.0 * half_sinc * half_sinc
+        b = (t - np.sin(t)) / (t2 * t)
     # V u = u + a (w x u) + b (w x (w x u))
     cx, cy, cz = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
     ccx, ccy, ccz = wy * cz - wz * cy, wz * cx - wx * cz, wx * cy - wy * cx
@@ -424,7 +445,7 @@ def sole_pose_error(placements, goal_rotations, goal_positions, error):
         for a in range(3):
             e = placements[s, a, 3] - goal_positions[s, a]
             error[6 * s + a] = e
-            largest = max(largest, abs(e))
+            largest = _max_keep_nan(largest, abs(e))
         for axis in range(3):
             m, n = (axis + 1) % 3, (axis + 2) % 3
             e_mn, e_nm = 0.0, 0.0
@@ -433,7 +454,7 @@ def sole_pose_error(placements, goal_rotations, goal_positions, error):
                 e_nm += goal_rotations[s, n, c] * placements[s, m, c]
             e = 0.5 * (e_mn - e_nm)
             error[6 * s + 3 + axis] = e
-            largest = max(largest, abs(e))
+            largest = _max_keep_nan(largest, abs(e))
     return largest
 
 
@@ -465,8 +486,8 @@ def least_norm_solution(A, b, inverse_weights, tolerance, out):
             for j in range(n):
                 s += A[i, j] * out[j]
             residual[i] = s
-            worst = max(worst, abs(s))
-        if worst <= tolerance:       # NaN fails this test
+            worst = _max_keep_nan(worst, abs(s))
+        if worst <= tolerance:       # NaN (kept by _max_keep_nan) fails this test
             return True
         if attempt == 1:
             return False
@@ -525,10 +546,10 @@ def tick_target_velocity(values, rates, angles, gain, leg_rule, arms_held, is_le
 
 @njit(cache=True)
 def largest_magnitude(values, index):
-    """``max |values[index]|`` (0 for an empty index)."""
+    """``max |values[index]|`` (0 for an empty index, NaN if one of them is NaN)."""
     largest = 0.0
     for i in index:
-        largest = max(largest, abs(values[i]))
+        largest = _max_keep_nan(largest, abs(values[i]))
     return largest
 
 
@@ -536,7 +557,9 @@ def largest_magnitude(values, index):
 def point_signed_distance(vertices, normals, offsets, x, y):
     """Signed distance of the point (x, y) to a convex polygon's boundary, > 0 inside (the
     scalar form of ``SupportPolygon.signed_distance``): inside, the least slack of the edge
-    lines; outside, the distance to the nearest edge segment."""
+    lines; outside, the distance to the nearest edge segment. NaN for a NaN point."""
+    if x != x or y != y:
+        return np.nan
     k = offsets.shape[0]
     inside = np.inf
     for i in range(k):
