@@ -320,7 +320,6 @@ class QPBuilder:
         self._box_upper = (self.upper + JOINT_LIMIT_TOL_RAD) / self.dt
         self._box_lower = (self.lower - JOINT_LIMIT_TOL_RAD) / self.dt
         self._box_vmax = np.concatenate([self.vmax, self.vmax])
-        self._box_neg_vmax = -self._box_vmax
         self._last_layout: _Layout | None = None
         self._edge_distance = np.zeros(self.MAX_EDGES)
         weights = np.ones(nv)
