@@ -116,6 +116,18 @@ def test_ntu_non_numeric_joint_value(tmp_path):
     assert import_error(path).endswith("line 11: value 3 of the joint line, 'z?', is not a number")
 
 
+def test_ntu_non_numeric_hand_state(tmp_path):
+    # Line 3 is the first body line: bodyID, clippedEdges, then the confidence and state of
+    # each hand (NTU RGB+D's skeleton format); its sixth value is handRightState.
+    lines = ntu_lines()
+    fields = lines[2].split()
+    fields[5] = "open"
+    lines[2] = " ".join(fields)
+    path = tmp_path / "hand.skeleton"
+    path.write_text("\n".join(lines) + "\n")
+    assert import_error(path).endswith("line 3: handRightState 'open' is not a number")
+
+
 def test_ntu_extra_lines_and_bad_counts(tmp_path):
     path = tmp_path / "extra.skeleton"
     path.write_text(NTU.read_text() + "1\n")

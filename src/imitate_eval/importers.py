@@ -318,28 +318,26 @@ def read_ntu_skeleton(path: str | Path, body: int | None = None) -> Session:
 def _ntu_numbers(raw: pd.DataFrame, first_numbers: np.ndarray, joint_rows: np.ndarray,
                  body_rows: np.ndarray, path: Path) -> dict[str, np.ndarray]:
     """Joint values ``(n_blocks, 25, 12)`` and hand states ``(n_blocks, 2)`` as floats."""
+
+    def numbers_of(c: int, rows: np.ndarray, what: str) -> np.ndarray:
+        """Column c of the given lines as floats; the first that is no number is an error
+        (``what`` names the value, with ``{text}`` where its text goes)."""
+        numbers = (first_numbers[rows] if c == 0 else pd.to_numeric(
+            raw[c].iloc[rows], errors="coerce").to_numpy(np.float64, na_value=np.nan))
+        bad = np.flatnonzero(np.isnan(numbers))
+        if bad.size:
+            r = rows[bad[0]]
+            text = what.format(text=repr(raw[c].iloc[r]))
+            raise ImportFormatError(f"line {r + 1}: {text} is not a number", path=path)
+        return numbers
+
     flat_rows = joint_rows.ravel()
     values = np.empty((len(flat_rows), _NTU_JOINT_FIELDS))
     for c in range(_NTU_JOINT_FIELDS):
-        column = raw[c].iloc[flat_rows]
-        numbers = (first_numbers[flat_rows] if c == 0 else pd.to_numeric(
-            column, errors="coerce").to_numpy(np.float64, na_value=np.nan))
-        bad = np.flatnonzero(np.isnan(numbers))
-        if bad.size:
-            r = flat_rows[bad[0]]
-            raise ImportFormatError(f"line {r + 1}: value {c + 1} of the joint line, "
-                                    f"{column.iloc[bad[0]]!r}, is not a number", path=path)
-        values[:, c] = numbers
+        values[:, c] = numbers_of(c, flat_rows, f"value {c + 1} of the joint line, {{text}},")
     hands = np.empty((len(body_rows), 2))
-    for k, c in enumerate((3, 5)):  # handLeftState, handRightState
-        numbers = pd.to_numeric(raw[c].iloc[body_rows], errors="coerce").to_numpy(
-            np.float64, na_value=np.nan)
-        bad = np.flatnonzero(np.isnan(numbers))
-        if bad.size:
-            r = body_rows[bad[0]]
-            raise ImportFormatError(f"line {r + 1}: {('handLeftState', 'handRightState')[k]} "
-                                    f"{raw[c].iloc[r]!r} is not a number", path=path)
-        hands[:, k] = numbers
+    for k, (c, name) in enumerate(((3, "handLeftState"), (5, "handRightState"))):
+        hands[:, k] = numbers_of(c, body_rows, name + " {text}")
     return {"joints": values.reshape(len(body_rows), N_JOINTS, _NTU_JOINT_FIELDS),
             "hands": hands}
 
