@@ -106,26 +106,20 @@ def test_ntu_short_joint_line(tmp_path):
     assert import_error(path).endswith("line 11: a joint line needs 12 values, found 11")
 
 
-def test_ntu_non_numeric_joint_value(tmp_path):
+# Line 3 is the first body line (bodyID, clippedEdges, then each hand's confidence and state,
+# NTU RGB+D's skeleton format: its sixth value is handRightState); line 11 a joint line.
+@pytest.mark.parametrize(("line", "field", "text", "message"), [
+    (10, 2, "z?", "line 11: value 3 of the joint line, 'z?', is not a number"),
+    (2, 5, "open", "line 3: handRightState 'open' is not a number"),
+])
+def test_ntu_non_numeric_value(tmp_path, line, field, text, message):
     lines = ntu_lines()
-    fields = lines[10].split()
-    fields[2] = "z?"
-    lines[10] = " ".join(fields)
+    fields = lines[line].split()
+    fields[field] = text
+    lines[line] = " ".join(fields)
     path = tmp_path / "text.skeleton"
     path.write_text("\n".join(lines) + "\n")
-    assert import_error(path).endswith("line 11: value 3 of the joint line, 'z?', is not a number")
-
-
-def test_ntu_non_numeric_hand_state(tmp_path):
-    # Line 3 is the first body line: bodyID, clippedEdges, then the confidence and state of
-    # each hand (NTU RGB+D's skeleton format); its sixth value is handRightState.
-    lines = ntu_lines()
-    fields = lines[2].split()
-    fields[5] = "open"
-    lines[2] = " ".join(fields)
-    path = tmp_path / "hand.skeleton"
-    path.write_text("\n".join(lines) + "\n")
-    assert import_error(path).endswith("line 3: handRightState 'open' is not a number")
+    assert import_error(path).endswith(message)
 
 
 def test_ntu_extra_lines_and_bad_counts(tmp_path):
