@@ -259,7 +259,8 @@ def test_kinectron_bad_json_and_bad_records(tmp_path):
     records = json.loads(KINECTRON.read_text())
     del records[2]["joints"][3]
     path.write_text(json.dumps(records))
-    assert import_error(path).endswith("frame 2: a body record needs 25 joints, found 24")
+    assert import_error(path).endswith(
+        "frame 2: a body record needs 25 joints (or ExerciseCheck's 20), found 24")
     records = json.loads(KINECTRON.read_text())
     del records[4]["joints"][6]["cameraY"]
     path.write_text(json.dumps(records))

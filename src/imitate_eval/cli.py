@@ -267,6 +267,16 @@ RerunOption = Annotated[bool, typer.Option(
     "--rerun", metavar="",
     help="Also write recording.rrd, the run in 3D with its time series, for the Rerun viewer "
          "(needs the optional rerun-sdk package: the 'rerun' extra).")]
+def _frame_rate(value: float | None) -> float | None:
+    if value is not None and not (math.isfinite(value) and 1.0 <= value <= 1000.0):
+        raise typer.BadParameter(f"{value} is not a frame rate from 1 to 1000 frames/s")
+    return value
+
+
+FpsOption = Annotated[float | None, typer.Option(
+    "--fps", metavar="RATE", callback=_frame_rate,
+    help="Frame rate of a recording that stores no timestamps (node-kinect2 body frames, "
+         "ExerciseCheck, Azure Kinect files without times).")]
 ConfigOption = Annotated[Path | None, typer.Option(
     "--config", metavar="TOML",
     help="TOML file overriding thresholds and gains (see docs/configuration.md).")]
@@ -285,11 +295,13 @@ def map_cli(
     body: Annotated[int | None, typer.Option(
         "--body", metavar="ID", help="Body id to use when the file holds several.")] = None,
     rerun: RerunOption = False,
+    fps: FpsOption = None,
 ) -> None:
     """Map every frame through GA-LVVJ, switch modes, balance, evaluate and report."""
     from .pipeline import run_map
 
-    result = run_map(session, robot=robot, out=out, config_path=config, body=body, rerun=rerun)
+    result = run_map(session, robot=robot, out=out, config_path=config, body=body, rerun=rerun,
+                     fps=fps)
     typer.echo(result.describe())
 
 
@@ -509,11 +521,14 @@ def synth_cli(
 @reports_errors
 def import_cli(
     source: Annotated[Path, typer.Argument(
-        metavar="FILE", help="NTU .skeleton, KinectReader .csv or Kinectron .json recording.")],
+        metavar="FILE", help="A recording: NTU .skeleton, KinectReader .csv, Kinectron, "
+                             "node-kinect2 or ExerciseCheck .json, Azure Kinect .json or .csv "
+                             "(recognised by its content).")],
     out: Annotated[Path, typer.Option(
         "--out", metavar="SESSION", help="Session file to write (.parquet, .csv, .csv.gz).")],
     body: Annotated[int | None, typer.Option(
-        "--body", metavar="ID", help="Body to keep (NTU: index or bodyID).")] = None,
+        "--body", metavar="ID", help="Body to keep: its id or index.")] = None,
+    fps: FpsOption = None,
 ) -> None:
     """Convert a recording in another real format into a session file."""
     from .atomic import check_output_file
@@ -522,7 +537,7 @@ def import_cli(
 
     check_output_file(out)
     session_file_kind(out)
-    session = import_recording(source, body=body)
+    session = import_recording(source, body=body, fps=fps)
     path = write_session(session, out)
     typer.echo(f"wrote {path} ({session.n_frames} frames)")
 

@@ -1,26 +1,43 @@
-"""Importers: real Kinect v2 recordings in other formats turned into a :class:`Session`.
+"""Importers: real recordings in other formats turned into a :class:`Session`.
+
+Kinect v2 (camera-space metres in Kinect SDK 2.0 joint order, kept unchanged):
 
 * NTU RGB+D ``.skeleton``: whitespace-separated text, 30 fps, no timestamps, up to two bodies per
   frame, each with its hand states and 25 joints ``x y z depthX depthY colorX colorY
   orientationW orientationX orientationY orientationZ trackingState``.
 * Microsoft KinectReader CSV (LabanotationSuite): no header, one line per frame: a timestamp in
   100-ns ticks and 25 x (X, Y, Z, trackingState), then a trailing comma; one body.
-* Kinectron JSON: a list of body records, each with ``record_timestamp`` (ms), ``trackingId``,
-  ``leftHandState``/``rightHandState`` and ``joints[25]`` with ``cameraX/Y/Z``; no per-joint
-  tracking state.
+* node-kinect2 JSON, the body frames of the Node.js ``kinect2`` package (``{bodies: [6 slots of
+  {bodyIndex, tracked, trackingId, leftHandState, rightHandState, joints[25] {cameraX, cameraY,
+  cameraZ, ...}}], floorClipPlane}``), as a list or wrapped in an object (``bodyFrames``, as
+  ExerciseCheck stores a trial); and the body records of the apps built on it: Kinectron (a
+  list of records with ``record_timestamp`` in ms) and ExerciseCheck (records of 20 joints).
+  No per-joint tracking state; node-kinect2 and ExerciseCheck store no time (``--fps``).
 
-All three give camera-space metres in Kinect SDK 2.0 joint order, which the session keeps
-unchanged. Every imported table goes through the same checks as a session file
+Azure Kinect Body Tracking (32 joints in millimetres, the Azure depth camera's axes), converted
+through the :data:`~imitate_eval.layouts.AZURE_KINECT` table:
+
+* the JSON of the SDK's ``offline_processor`` sample: ``{frames: [{timestamp_usec, frame_id,
+  bodies: [{body_id, joint_positions[32][3], joint_orientations[32][4]}]}], joint_names}``;
+* a CSV with one row per frame and body and a header naming each joint's ``X, Y, Z`` and
+  optionally its ``CONFIDENCE`` (``PELVIS_X, PELVIS_Y, PELVIS_Z, PELVIS_CONFIDENCE, ...``), a
+  body id, a time in microseconds and a frame number.
+
+:func:`detect_format` tells the formats apart by content, whatever the suffix. Every imported
+table goes through the same checks as a session file
 (:func:`imitate_eval.ingest.session_from_frame`). Rows in messages: ``line N`` (1-based) for
-KinectReader, ``frame N`` (the session's ``frame`` value, 0-based as in the file) for NTU and
-Kinectron. ``docs/session-format.md`` documents every choice made here.
+KinectReader, ``data row N`` (1-based, the header not counted) for Azure CSV, ``frame N`` (0-based
+position in the file) for the others. ``docs/session-format.md`` documents every choice made here.
 """
 
 from __future__ import annotations
 
+import csv
+import gzip
 import json
 import math
 import re
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -32,15 +49,23 @@ from .errors import ImportFormatError
 from .ingest import (
     COORDINATE_COLUMNS,
     COORDINATE_LIMIT_M,
+    FLOOR_COLUMNS,
+    FRAME_LIMIT,
     HAND_COLUMNS,
     STATE_COLUMNS,
+    _float_columns,
+    _integer_columns,
+    _is_number,
+    _is_number_column,
     brief,
     check_input_file,
     file_kind,
     first_text_line,
     session_from_frame,
+    text_head_lines,
     utf8_error,
 )
+from .layouts import AZURE_KINECT, KINECT_V2, KINECT_V2_FIRST_20, SkeletonLayout, to_kinect_v2
 from .session import DEFAULT_FPS, Session
 from .skeleton import KINECT_JOINTS, N_JOINTS, HandState, TrackingState
 
@@ -51,45 +76,180 @@ KINECTREADER_FIELDS = 1 + 4 * N_JOINTS  # timestamp, then X, Y, Z, state per joi
 KINECTRON_MS_PER_S = 1000.0
 #: NTU RGB+D is recorded at the Kinect v2's 30 frames per second and stores no timestamps.
 NTU_FPS = DEFAULT_FPS
+#: Azure Kinect device timestamps count microseconds.
+AZURE_US_PER_S = 1_000_000
 
 _NTU_BODY_FIELDS = 10   # bodyID clippedEdges handLeftConfidence handLeftState ... trackingState
 _NTU_JOINT_FIELDS = 12  # x y z depthX depthY colorX colorY orientationWXYZ trackingState
 _NTU_BODY_BLOCK = 2 + N_JOINTS  # body line, the line "25", 25 joint lines
 #: Body ids are stored as int64 (Kinect tracking ids are 64-bit; real ones stay below 2**63).
 BODY_ID_LIMIT = 2**63 - 1
+#: A frame rate given with ``--fps`` lies in this range (frames per second): the session's time
+#: checks want a median step between 1 ms and 1 s.
+FPS_RANGE = (1.0, 1000.0)
+
+#: The formats :func:`detect_format` returns, and how messages name them.
+FORMATS: dict[str, str] = {
+    "session-csv": "session CSV",
+    "session-parquet": "session Parquet",
+    "ntu": "NTU RGB+D .skeleton",
+    "kinectreader": "KinectReader CSV",
+    "json": "Kinectron, node-kinect2 or ExerciseCheck JSON, Azure Kinect offline_processor JSON",
+    "azure-csv": "Azure Kinect CSV",
+}
+SESSION_FORMATS = ("session-csv", "session-parquet")
+TRIED = ", ".join(FORMATS.values())
 
 
-def import_recording(path: str | Path, body: int | None = None) -> Session:
+def check_fps(fps: float | None, path: Path) -> float | None:
+    """``--fps``, checked: None, or a finite rate in :data:`FPS_RANGE`."""
+    if fps is None:
+        return None
+    low, high = FPS_RANGE
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not math.isfinite(fps) \
+            or not low <= fps <= high:
+        raise ImportFormatError(f"--fps {fps}: a frame rate is a number of frames per second "
+                                f"from {low:g} to {high:g}", path=path)
+    return float(fps)
+
+
+def _no_fps(fps: float | None, what: str, path: Path) -> None:
+    if fps is not None:
+        raise ImportFormatError(f"--fps {fps}: {what}; leave out --fps", path=path)
+
+
+def import_recording(path: str | Path, body: int | None = None,
+                     fps: float | None = None) -> Session:
     """Read a recording in a real non-session format as a :class:`Session`.
 
     Args:
-        path: NTU ``.skeleton``, KinectReader ``.csv`` / ``.csv.gz`` or Kinectron ``.json``.
-        body: the body to keep. NTU and Kinectron: a body ID (NTU ``bodyID``, Kinectron
-            ``trackingId``) or, if no body has that ID, an index into the bodies in order of
-            first appearance. Without it, the body with the most tracked joints over the
-            recording (ties: the first to appear). KinectReader holds one body: only 0 or None.
+        path: a ``.skeleton``, ``.json``, ``.csv`` or ``.csv.gz`` file in one of the formats of
+            this module, recognised by its content (:func:`detect_format`).
+        body: the body to keep: a body id (NTU ``bodyID``, node-kinect2 and Kinectron
+            ``trackingId``, Azure ``body_id``) or, if no body has that id, an index into the
+            bodies in order of first appearance. Without it, the body with the most tracked
+            joints over the recording (ties: the first to appear). KinectReader, and Azure CSV
+            without a body column, hold one body: only 0 or None.
+        fps: the frame rate of a recording that stores no time (node-kinect2 body frames,
+            ExerciseCheck records, Azure files without timestamps); an error for one that does.
 
     Raises:
         ImportFormatError: one line naming the file, line/frame and the problem.
     """
     path = Path(path)
     kind = file_kind(path)
-    if kind not in (".skeleton", ".json", ".csv", ".csv.gz"):
+    if kind not in (".skeleton", ".json", ".csv", ".csv.gz", ".parquet"):
         raise ImportFormatError(
             f"unsupported recording type {''.join(path.suffixes) or '(no suffix)'!r}; expected "
-            f"an NTU .skeleton, a KinectReader .csv or a Kinectron .json", path=path)
+            f"a .skeleton, .json, .csv or .csv.gz recording", path=path)
     check_input_file(path, ImportFormatError)
-    if kind == ".skeleton":
+    fmt = detect_format(path)
+    if fmt in SESSION_FORMATS:
+        raise ImportFormatError(f"a {FORMATS[fmt]} in the wide format needs no import (map reads "
+                                f"it as it is)", path=path)
+    return read_recording(path, fmt, body=body, fps=fps)
+
+
+def read_recording(path: Path, fmt: str, body: int | None = None,
+                   fps: float | None = None) -> Session:
+    """Read ``path`` as the importable format ``fmt`` of :func:`detect_format`."""
+    fps = check_fps(fps, path)
+    if fmt == "ntu":
+        _no_fps(fps, "an NTU RGB+D recording has its own rate, 30 frames/s", path)
         return read_ntu_skeleton(path, body=body)
-    if kind == ".json":
-        return read_kinectron(path, body=body)
-    first_line = first_text_line(path, kind, ImportFormatError)
-    if not looks_like_kinectreader(first_line):
-        raise ImportFormatError(
-            "not a KinectReader CSV (its first line should be a timestamp and 100 numbers "
-            "ending in a comma, with no header); a session CSV in the wide format needs no "
-            "import", path=path)
-    return read_kinectreader(path, body=body)
+    if fmt == "kinectreader":
+        _no_fps(fps, "a KinectReader recording has its own timestamps", path)
+        return read_kinectreader(path, body=body)
+    if fmt == "azure-csv":
+        return read_azure_csv(path, body=body, fps=fps)
+    if fmt == "json":
+        data = read_json(path)
+        if isinstance(data, dict) and "frames" in data:
+            return read_azure_json(path, body=body, fps=fps, data=data)
+        return read_node_kinect2(path, body=body, fps=fps, data=data)
+    raise ValueError(f"not an importable format: {fmt!r}")  # pragma: no cover - a caller's bug
+
+
+# ---------------------------------------------------------------------------------------------
+# Which format a file holds
+
+
+def azure_column_key(name: object) -> str:
+    """A CSV column name as the Azure CSV reader compares it: upper case, ``.``, ``-`` and spaces
+    as ``_``, the documentation's ``SPINE_NAVAL`` as the SDK's ``SPINE_NAVEL``."""
+    key = re.sub(r"[\s.\-]+", "_", str(name).strip().upper())
+    for alias, joint in AZURE_KINECT.aliases.items():
+        key = key.replace(alias, joint)
+    return key
+
+
+_AZURE_X_COLUMNS = frozenset(f"{joint}_X" for joint in AZURE_KINECT.joints)
+
+
+def _looks_like_ntu(lines: list[str], loose: bool) -> bool:
+    """NTU's first line is the number of frames, its second that of the first frame's bodies.
+    ``loose`` (a ``.skeleton`` file): the first line holds numbers only, so that the NTU reader
+    names what is wrong with them."""
+    first = lines[0].split()
+    if loose:
+        return bool(first) and all(_is_number(token) for token in first)
+    return all(len(line.split()) == 1 and line.strip().isdigit() for line in lines[:2])
+
+
+def detect_format(path: Path) -> str:
+    """The format of a session or recording file, told by its content, the suffix only breaking
+    ties: one of :data:`FORMATS`.
+
+    JSON (first character ``[`` or ``{``), a KinectReader frame (an integer and 100 more fields),
+    an Azure Kinect CSV header (``<JOINT>_X`` columns), a session CSV header (a column of the
+    wide format, or numbers: the session reader then names the missing header), an NTU count
+    line and Parquet's magic bytes. A ``.parquet`` file that is none of the importable text
+    formats is left to the Parquet reader, a ``.skeleton`` whose first line holds numbers to
+    the NTU reader, so that each names its own damage. Anything else is an ImportFormatError
+    naming the formats tried.
+    """
+    path = Path(path)
+    kind = file_kind(path) or ".csv"
+    if kind != ".csv.gz":
+        with path.open("rb") as fh:
+            start = fh.read(4)
+        if start == b"PAR1":
+            return "session-parquet"
+    try:
+        lines = text_head_lines(path, kind, ImportFormatError)
+    except ImportFormatError:
+        if kind == ".parquet":
+            return "session-parquet"  # binary: its reader says what is wrong with it
+        raise
+    if not lines:
+        if kind == ".parquet":
+            return "session-parquet"
+        raise ImportFormatError("file is empty", path=path)
+    first = lines[0].lstrip("\ufeff").strip()
+    if first[:1] in ("[", "{"):
+        return "json"
+    if looks_like_kinectreader(first):
+        return "kinectreader"
+    if "," in first:
+        names = [name.strip() for name in next(csv.reader([first]))]
+        # The session's names first: its Head_x and Neck_x are Azure joints' too.
+        session = any(_is_number_column(name) for name in names)
+        if not session and any(azure_column_key(name) in _AZURE_X_COLUMNS for name in names):
+            return "azure-csv"
+        if kind == ".parquet":
+            return "session-parquet"
+        if session or sum(_is_number(name) for name in names) > len(names) // 2:
+            return "session-csv"
+    elif _looks_like_ntu(lines, loose=kind == ".skeleton"):
+        return "ntu"
+    if kind == ".parquet":
+        return "session-parquet"
+    raise ImportFormatError(f"looks like none of the formats read here (tried: {TRIED}); its "
+                            f"first line is {_shown(first)}", path=path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared pieces
 
 
 def _wide_table(points_m: np.ndarray, joint_state: np.ndarray | None = None,
@@ -107,7 +267,8 @@ def read_json(path: Path) -> Any:
     """The parsed content of a JSON recording; one-line errors for text that is not UTF-8, is
     not JSON or is nested too deeply to parse."""
     try:
-        with path.open("rb") as fh:
+        opener = gzip.open if file_kind(path) == ".csv.gz" else open
+        with opener(path, "rb") as fh:
             return json.loads(fh.read())
     except UnicodeDecodeError:
         raise utf8_error(path, ".json", ImportFormatError) from None
@@ -116,8 +277,9 @@ def read_json(path: Path) -> Any:
                                 f"{exc.colno})", path=path) from None
     except RecursionError:
         raise ImportFormatError("not readable JSON: nested too deeply", path=path) from None
-    except OSError as exc:
-        raise ImportFormatError(f"cannot be read ({exc.strerror})", path=path) from None
+    except (OSError, EOFError, zlib.error) as exc:
+        raise ImportFormatError(f"cannot be read ({getattr(exc, 'strerror', None) or brief(exc)})",
+                                path=path) from None
 
 
 def _shown(value: Any) -> str:
@@ -427,29 +589,64 @@ def _ntu_numbers(raw: pd.DataFrame, first_numbers: np.ndarray, joint_rows: np.nd
 
 
 # ---------------------------------------------------------------------------------------------
-# Kinectron JSON
+# node-kinect2 JSON: body frames, and the body records of Kinectron and ExerciseCheck
+
+#: Where wrappers keep the frames: ExerciseCheck's trials (``{"bodyFrames": ...}``).
+BODY_FRAMES_KEYS = ("bodyFrames", "bodyframes", "BodyFrames")
+#: Time fields of frames and records, in milliseconds: Kinectron's ``record_timestamp`` and the
+#: ``timestamp`` (JavaScript's ``Date.now()``) that recorders add to node-kinect2 frames.
+TIMESTAMP_FIELDS_MS = ("record_timestamp", "timestamp")
+#: Body records by joint count: Kinect v2's 25 joints, or ExerciseCheck's first 20.
+NODE_KINECT2_LAYOUTS: dict[int, SkeletonLayout] = {
+    layout.n_joints: layout for layout in (KINECT_V2, KINECT_V2_FIRST_20)}
+#: Largest inflated size of a deflated ``bodyFrames`` string (ExerciseCheck stores at most
+#: 4,400 body records, some 50 MB of JSON): a bigger one is refused, not allocated.
+INFLATE_LIMIT_BYTES = 1 << 30
 
 
-def read_kinectron(path: str | Path, body: int | None = None) -> Session:
-    """Read a Kinectron recording (JSON list of body records).
+def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | None = None, *,
+                      data: Any = None) -> Session:
+    """Read node-kinect2 body frames, or Kinectron / ExerciseCheck body records (JSON).
 
-    ``frame`` is the record's 0-based index in the list (a record holding a list of bodies
-    counts as one frame); ``time_s`` is ``record_timestamp`` minus that of the body's first
-    record, in seconds. Records with ``"tracked": false`` are no body. Joints carry no tracking
-    state: 2 (tracked) where the three coordinates are numbers, 0 where one is null. A record
-    without ``leftHandState``/``rightHandState`` gets 0 (unknown). ``body_id`` is the
-    ``trackingId``.
+    The document is a list of frames, or an object holding them under ``bodyFrames`` (as a
+    list, its JSON text, or that text deflated as ExerciseCheck's ``pako.deflate`` stores it), or
+    a list of one such object. A frame is either a node-kinect2 body frame, ``{bodies: [...],
+    floorClipPlane: {x, y, z, w}}``, or a body record (a list of records: one frame of several
+    bodies); a file holds one kind or the other. Records with ``"tracked": false`` are no body.
+
+    Rows: body frames give one row per frame (0-based ``frame``), the chosen body's joints NaN
+    with hands 1 (not tracked) where it is absent; records give one row per record of the
+    chosen body, ``frame`` being the record's index in the list. ``time_s``: the rows'
+    ``record_timestamp`` or ``timestamp`` (ms) minus the first row's, all rows having one or
+    none; without, ``(frame - first frame) / fps``, which ``--fps`` must then give. Joints carry
+    no tracking state: 2 where the three coordinates are numbers, 0 where one is null (and for
+    the five joints ExerciseCheck drops). Hand states default to 0 (unknown); ``body_id`` is the
+    ``trackingId`` (or ``bodyIndex`` without one); ``floorClipPlane`` gives the floor columns.
     """
     path = Path(path)
-    check_input_file(path, ImportFormatError)
-    data = read_json(path)
-    if not isinstance(data, list) or not data:
-        raise ImportFormatError("a Kinectron recording is a non-empty JSON list of body "
-                                "records", path=path)
-
+    if data is None:
+        check_input_file(path, ImportFormatError)
+        data = read_json(path)
+    frames = _node_kinect2_frames(data, path)
+    body_frames = _is_body_frame(frames[0])
     records: list[tuple[int, dict]] = []  # (frame, body record)
-    for f, item in enumerate(data):
-        bodies = item if isinstance(item, list) else [item]
+    frame_times: list[tuple[str, float] | None] = []  # body frames: their own time, if any
+    floors: list[np.ndarray | None] = []
+    for f, item in enumerate(frames):
+        if _is_body_frame(item) != body_frames:
+            first, this = ("a body frame", "a body record") if body_frames else \
+                ("a body record", "a body frame")
+            raise ImportFormatError(f"frame {f}: {this} where frame 0 is {first}; a recording "
+                                    f"holds one kind", path=path)
+        if body_frames:
+            bodies = item["bodies"]
+            if not isinstance(bodies, list):
+                raise ImportFormatError(f"frame {f}: bodies is {_shown(bodies)}, not a JSON list "
+                                        f"of body slots", path=path)
+            frame_times.append(_time_ms(item, f, path))
+            floors.append(_floor_clip_plane(item, f, path))
+        else:
+            bodies = item if isinstance(item, list) else [item]
         for record in bodies:
             if not isinstance(record, dict):
                 raise ImportFormatError(f"frame {f}: a body record is a JSON object, found "
@@ -457,32 +654,180 @@ def read_kinectron(path: str | Path, body: int | None = None) -> Session:
             if record.get("tracked", True) is not False:
                 records.append((f, record))
 
-    def body_key(f: int, record: dict) -> int:
-        name = "trackingId" if "trackingId" in record else "bodyIndex"
-        return int(checked_number(record.get(name), name, f"frame {f}", path, whole=True,
-                                  low=0, high=BODY_ID_LIMIT, digits_ok=True))
-
-    keys = [body_key(f, record) for f, record in records]
+    keys = [_body_key(f, record, path) for f, record in records]
+    _no_body_twice([f for f, _ in records], keys, "trackingId", path)
     present = list(dict.fromkeys(keys))
-    points = [_kinectron_points(f, record, path) for f, record in records]
+    points = [_node_kinect2_points(f, record, path) for f, record in records]
     tracked = [sum(int(np.isfinite(p).all(axis=1).sum())
                    for p, k in zip(points, keys, strict=True) if k == b) for b in present]
     chosen = present[choose_body(present, tracked, body, path, "trackingId")]
     mine = [i for i, k in enumerate(keys) if k == chosen]
 
-    frames = np.array([records[i][0] for i in mine], dtype=np.int64)
-    stamps_ms = np.array([_kinectron_number(records[i], "record_timestamp", path)
-                          for i in mine])
-    hands = np.array([[_kinectron_number(records[i], name, path, default=HandState.UNKNOWN,
-                                         whole=True, low=0, high=max(HandState))
-                       for name in ("leftHandState", "rightHandState")] for i in mine])
-    points_m = np.stack([points[i] for i in mine])
-    table = _wide_table(points_m, frame=frames,
-                        time_s=(stamps_ms - stamps_ms[0]) / KINECTRON_MS_PER_S,
+    def hands_of(i: int) -> list[float]:
+        return [_kinectron_number(records[i], name, path, default=HandState.UNKNOWN, whole=True,
+                                  low=0, high=max(HandState))
+                for name in ("leftHandState", "rightHandState")]
+
+    if body_frames:
+        n = len(frames)
+        frame = np.arange(n, dtype=np.int64)
+        points_m = np.full((n, N_JOINTS, 3), np.nan)
+        hands = np.full((n, 2), float(HandState.NOT_TRACKED))
+        for i in mine:
+            points_m[records[i][0]] = points[i]
+            hands[records[i][0]] = hands_of(i)
+        times = frame_times
+        what = "body frame"
+    else:
+        frame = np.array([records[i][0] for i in mine], dtype=np.int64)
+        points_m = np.stack([points[i] for i in mine])
+        hands = np.array([hands_of(i) for i in mine])
+        times = [_time_ms(records[i][1], records[i][0], path) for i in mine]
+        what = "body record"
+    time_s, time_column = _row_times(times, frame, fps, what, path)
+    extra = {}
+    if any(plane is not None for plane in floors):
+        planes = np.array([np.full(4, np.nan) if plane is None else plane for plane in floors])
+        extra = dict(zip(FLOOR_COLUMNS, planes.T, strict=True))
+    table = _wide_table(points_m, frame=frame, time_s=time_s,
                         **dict(zip(HAND_COLUMNS, hands.T, strict=True)),
-                        body_id=np.full(len(mine), chosen, dtype=np.int64))
-    return session_from_frame(table, path, where=lambda i: f"frame {frames[i]}",
-                              error=ImportFormatError, time_column="record_timestamp (ms)")
+                        body_id=np.full(len(frame), chosen, dtype=np.int64), **extra)
+    return session_from_frame(table, path, where=lambda i: f"frame {frame[i]}",
+                              error=ImportFormatError, time_column=time_column)
+
+
+#: The earlier name: Kinectron recordings are node-kinect2 body records with timestamps.
+read_kinectron = read_node_kinect2
+
+
+def _no_body_twice(frames: Sequence[int], keys: Sequence[int], id_name: str,
+                   path: Path) -> None:
+    """A body appears at most once in a frame."""
+    seen: set[tuple[int, int]] = set()
+    for pair in zip(frames, keys, strict=True):
+        if pair in seen:
+            raise ImportFormatError(f"frame {pair[0]}: {id_name} {pair[1]} appears twice",
+                                    path=path)
+        seen.add(pair)
+
+
+def _is_body_frame(item: Any) -> bool:
+    return isinstance(item, dict) and "bodies" in item
+
+
+def _node_kinect2_frames(data: Any, path: Path) -> list:
+    """The frames of a node-kinect2 document: a list, or unwrapped from ``bodyFrames``."""
+    if isinstance(data, list) and len(data) == 1 and isinstance(data[0], dict) \
+            and any(key in data[0] for key in BODY_FRAMES_KEYS):
+        data = data[0]  # one trial saved as a list of one
+    if isinstance(data, dict):
+        key = next((key for key in BODY_FRAMES_KEYS if key in data), None)
+        if key is not None:
+            data = _decoded_frames(data[key], key, path)
+        elif "bodies" in data:
+            data = [data]  # a single body frame
+        else:
+            keys = ", ".join(str(k) for k in list(data)[:6]) or "none"
+            raise ImportFormatError(
+                f"a JSON object of none of the layouts read here (tried: node-kinect2 frames "
+                f"under bodyFrames or a body frame with bodies, Azure Kinect frames under "
+                f"frames); its keys: {_shown(keys)}", path=path)
+    if not isinstance(data, list):
+        raise ImportFormatError(f"a JSON {type(data).__name__}: a node-kinect2 or Kinectron "
+                                f"recording is a list of frames or body records, or an object "
+                                f"with bodyFrames", path=path)
+    if not data:
+        raise ImportFormatError("holds no frames (an empty list)", path=path)
+    return data
+
+
+def _decoded_frames(value: Any, key: str, path: Path) -> Any:
+    """``bodyFrames`` as stored: a list, its JSON text, or that text deflated (zlib) into a
+    string of byte values, as ExerciseCheck's ``pako.deflate(text, {to: 'string'})`` writes."""
+    if not isinstance(value, str):
+        return value
+    text = value
+    if value.lstrip()[:1] not in ("[", "{"):
+        try:
+            packed = value.encode("latin-1")  # one character per byte
+            inflater = zlib.decompressobj()
+            raw = inflater.decompress(packed, INFLATE_LIMIT_BYTES)
+            if inflater.unconsumed_tail:
+                raise ImportFormatError(f"{key}: the deflated frames inflate beyond "
+                                        f"{INFLATE_LIMIT_BYTES >> 20} MiB", path=path)
+            text = raw.decode("utf-8")
+        except (UnicodeError, zlib.error):
+            raise ImportFormatError(f"{key}: a string that is neither JSON nor deflated JSON",
+                                    path=path) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ImportFormatError(f"{key}: not valid JSON: {exc.msg} (character {exc.pos})",
+                                path=path) from None
+    except RecursionError:
+        raise ImportFormatError(f"{key}: not readable JSON: nested too deeply",
+                                path=path) from None
+
+
+def _body_key(f: int, record: dict, path: Path) -> int:
+    name = "trackingId" if "trackingId" in record else "bodyIndex"
+    return int(checked_number(record.get(name), name, f"frame {f}", path, whole=True, low=0,
+                              high=BODY_ID_LIMIT, digits_ok=True))
+
+
+def _time_ms(item: dict, f: int, path: Path) -> tuple[str, float] | None:
+    """``(field, milliseconds)`` of a frame or record that has a time field, else None."""
+    for name in TIMESTAMP_FIELDS_MS:
+        if item.get(name) is not None:
+            return name, float(checked_number(item[name], name, f"frame {f}", path))
+    return None
+
+
+def _row_times(times: list[tuple[str, float] | None], frame: np.ndarray, fps: float | None,
+               what: str, path: Path) -> tuple[np.ndarray, str]:
+    """``time_s`` of the rows and where it came from (for messages): the rows' own times in
+    ms, or ``frame / fps`` where no row has one."""
+    have = [t is not None for t in times]
+    if all(have):
+        if fps is not None:
+            _no_fps(fps, "the recording has its own timestamps", path)
+        stamps_ms = np.array([t[1] for t in times])
+        return (stamps_ms - stamps_ms[0]) / KINECTRON_MS_PER_S, f"{times[0][0]} (ms)"
+    if any(have):
+        i, k = have.index(False), have.index(True)
+        raise ImportFormatError(f"frame {frame[i]}: the {what} has no "
+                                f"{' or '.join(TIMESTAMP_FIELDS_MS)}, but that of frame "
+                                f"{frame[k]} has", path=path)
+    return _frames_per_second(frame, fps, path, "node-kinect2 body frames and ExerciseCheck "
+                                                "records store none")
+
+
+def _frames_per_second(frame: np.ndarray, fps: float | None, path: Path,
+                       why: str) -> tuple[np.ndarray, str]:
+    """Times of frames numbered ``frame`` at ``--fps``, which a recording without timestamps
+    needs."""
+    if fps is None:
+        raise ImportFormatError(f"no timestamps in the file ({why}): give the recording's frame "
+                                f"rate with --fps (a Kinect streams 30 frames/s)", path=path)
+    return (frame - frame[0]) / fps, f"frame / --fps {fps:g}"
+
+
+def _floor_clip_plane(item: dict, f: int, path: Path) -> np.ndarray | None:
+    """A body frame's ``floorClipPlane`` ``{x, y, z, w}`` as ``(4,)`` floats, or None."""
+    plane = item.get("floorClipPlane")
+    if plane is None:
+        return None
+    if not isinstance(plane, dict):
+        raise ImportFormatError(f"frame {f}: floorClipPlane is {_shown(plane)}, not an object "
+                                f"{{x, y, z, w}}", path=path)
+    values = []
+    for axis in "xyzw":
+        if axis not in plane:
+            raise ImportFormatError(f"frame {f}: floorClipPlane has no {axis}", path=path)
+        values.append(float(checked_number(plane[axis], f"floorClipPlane.{axis}", f"frame {f}",
+                                           path, low=-COORDINATE_LIMIT_M,
+                                           high=COORDINATE_LIMIT_M)))
+    return np.array(values)
 
 
 def _kinectron_number(entry: tuple[int, dict], name: str, path: Path,
@@ -494,18 +839,23 @@ def _kinectron_number(entry: tuple[int, dict], name: str, path: Path,
     return float(checked_number(value, name, f"frame {f}", path, **limits))
 
 
-def _kinectron_points(f: int, record: dict, path: Path) -> np.ndarray:
-    """``(25, 3)`` camera-space metres of one body record; NaN where a coordinate is null."""
+def _node_kinect2_points(f: int, record: dict, path: Path) -> np.ndarray:
+    """``(25, 3)`` camera-space metres of one body record; NaN where a coordinate is null and
+    for the joints a 20-joint (ExerciseCheck) record lacks."""
     joints = record.get("joints")
-    if not isinstance(joints, list) or len(joints) != N_JOINTS:
+    layout = NODE_KINECT2_LAYOUTS.get(len(joints)) if isinstance(joints, list) else None
+    if layout is None:
         found = len(joints) if isinstance(joints, list) else "no"
-        raise ImportFormatError(f"frame {f}: a body record needs {N_JOINTS} joints, found "
-                                f"{found}", path=path)
+        raise ImportFormatError(f"frame {f}: a body record needs {N_JOINTS} joints (or "
+                                f"ExerciseCheck's 20), found {found}", path=path)
     try:
         rows = [(j["cameraX"], j["cameraY"], j["cameraZ"]) for j in joints]
         # type(), not isinstance: a JSON true is a bool, and numpy would read "1.5" as 1.5
         if all(type(v) in (float, int) or v is None for row in rows for v in row):
-            return np.array(rows, dtype=np.float64)  # None (JSON null) becomes NaN
+            values = np.array(rows, dtype=np.float64)  # None (JSON null) becomes NaN
+            if np.isfinite(values[~np.isnan(values)]).all() and \
+                    (np.abs(values[~np.isnan(values)]) <= COORDINATE_LIMIT_M).all():
+                return to_kinect_v2(layout, values[None])[0][0]
     except (KeyError, TypeError, ValueError, OverflowError):
         pass
     for j, joint in enumerate(joints):  # find and name the faulty value
@@ -517,3 +867,261 @@ def _kinectron_points(f: int, record: dict, path: Path) -> np.ndarray:
                 checked_number(joint[name], name, f"frame {f}, joint {KINECT_JOINTS[j]}", path,
                                low=-COORDINATE_LIMIT_M, high=COORDINATE_LIMIT_M)
     raise ImportFormatError(f"frame {f}: joints cannot be read", path=path)  # pragma: no cover
+
+
+# ---------------------------------------------------------------------------------------------
+# Azure Kinect Body Tracking: offline_processor JSON and CSV exports
+
+#: The unit of the Azure layout's coordinates, for the per-value range check (100 m in mm).
+_AZURE_COORDINATE_LIMIT = COORDINATE_LIMIT_M / AZURE_KINECT.metres_per_unit
+
+
+def read_azure_json(path: str | Path, body: int | None = None, fps: float | None = None, *,
+                    data: Any = None) -> Session:
+    """Read the JSON that the Azure Kinect Body Tracking SDK's ``offline_processor`` writes.
+
+    ``{frames: [{timestamp_usec, frame_id, num_bodies, bodies: [{body_id, joint_positions[32]
+    [x, y, z] (mm), joint_orientations[32] [w, x, y, z]}]}], joint_names[32], ...}``. Joints are
+    in ``joint_names`` order where that is given, else in the SDK's ``k4abt_joint_id_t`` order;
+    they go through :data:`~imitate_eval.layouts.AZURE_KINECT` (mm to m, Azure axes to Kinect
+    v2's, 32 joints to 25). One row per entry of ``frames``: ``frame`` is its ``frame_id`` (or
+    its 0-based position), ``time_s`` its ``timestamp_usec`` minus the first frame's, in seconds
+    (without timestamps: from ``--fps``); the chosen body's joints are NaN where it is absent.
+    The format has no confidence, hand states or floor: joints with coordinates are tracked (2),
+    hands unknown (0). Orientations are not read.
+    """
+    path = Path(path)
+    if data is None:
+        check_input_file(path, ImportFormatError)
+        data = read_json(path)
+    frames = data.get("frames") if isinstance(data, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise ImportFormatError(f"an Azure Kinect recording is an object with a non-empty list "
+                                f"frames; found {_shown(frames)}", path=path)
+    order = _azure_joint_order(data.get("joint_names"), path)
+    stamps: list[int | None] = []
+    frame_ids: list[int | None] = []
+    entries: list[tuple[int, int, np.ndarray]] = []  # (frame, body_id, (32, 3) mm)
+    for f, item in enumerate(frames):
+        where = f"frame {f}"
+        if not isinstance(item, dict):
+            raise ImportFormatError(f"{where}: a frame is a JSON object, found "
+                                    f"{type(item).__name__}", path=path)
+        stamps.append(_optional_whole(item, "timestamp_usec", where, path, BODY_ID_LIMIT))
+        frame_ids.append(_optional_whole(item, "frame_id", where, path, FRAME_LIMIT))
+        bodies = item.get("bodies")
+        if not isinstance(bodies, list):
+            raise ImportFormatError(f"{where}: bodies is {_shown(bodies)}, not a JSON list",
+                                    path=path)
+        for record in bodies:
+            if not isinstance(record, dict):
+                raise ImportFormatError(f"{where}: a body is a JSON object, found "
+                                        f"{type(record).__name__}", path=path)
+            body_id = int(checked_number(record.get("body_id"), "body_id", where, path,
+                                         whole=True, low=0, high=BODY_ID_LIMIT))
+            positions = _azure_positions(record, f"{where}, body {body_id}", path)
+            entries.append((f, body_id, positions[:, order] if order is not None else positions))
+    if not entries:
+        raise ImportFormatError(f"no body in any of the {len(frames)} frames", path=path)
+    _no_body_twice([e[0] for e in entries], [e[1] for e in entries], "body_id", path)
+
+    n = len(frames)
+    points = np.full((n, AZURE_KINECT.n_joints, 3), np.nan)
+    ids = [body_id for _, body_id, _ in entries]
+    present = list(dict.fromkeys(ids))
+    used = AZURE_KINECT.source_index[AZURE_KINECT.source_index >= 0]
+    tracked = [sum(int(np.isfinite(p[:, used]).all(axis=0).sum()) for _, b, p in entries
+                   if b == candidate) for candidate in present]
+    chosen = present[choose_body(present, tracked, body, path, "body_id")]
+    for f, body_id, positions in entries:
+        if body_id == chosen:
+            points[f] = positions.T
+    points_m, joint_state = to_kinect_v2(AZURE_KINECT, points)
+    frame = _all_or_none(frame_ids, "frame_id", path)
+    frame = np.arange(n, dtype=np.int64) if frame is None else frame
+    stamp = _all_or_none(stamps, "timestamp_usec", path)
+    if stamp is None:
+        time_s, time_column = _frames_per_second(frame, fps, path,
+                                                 "no frame has a timestamp_usec")
+    else:
+        _no_fps(fps, "the recording has its own timestamps (timestamp_usec)", path)
+        time_s, time_column = (stamp - stamp[0]) / AZURE_US_PER_S, "timestamp_usec (µs)"
+    table = _wide_table(points_m, joint_state, frame=frame, time_s=time_s,
+                        body_id=np.full(n, chosen, dtype=np.int64))
+    return session_from_frame(table, path, where=lambda i: f"frame {i}",
+                              error=ImportFormatError, time_column=time_column)
+
+
+def _optional_whole(item: dict, name: str, where: str, path: Path, high: int) -> int | None:
+    value = item.get(name)
+    if value is None:
+        return None
+    return int(checked_number(value, name, where, path, whole=True, low=0, high=high))
+
+
+def _all_or_none(values: list[int | None], name: str, path: Path) -> np.ndarray | None:
+    """``values`` as int64 when every frame has one, None when none has; an error otherwise."""
+    have = [v is not None for v in values]
+    if not any(have):
+        return None
+    if not all(have):
+        raise ImportFormatError(f"frame {have.index(False)}: no {name}, but frame "
+                                f"{have.index(True)} has one", path=path)
+    return np.array(values, dtype=np.int64)
+
+
+def _azure_joint_order(names: Any, path: Path) -> np.ndarray | None:
+    """Where each joint of the file goes in the layout's order (``joint_names``), or None: the
+    SDK's order."""
+    if names is None:
+        return None
+    if not isinstance(names, list) or len(names) != AZURE_KINECT.n_joints \
+            or not all(isinstance(name, str) for name in names):
+        raise ImportFormatError(f"joint_names is {_shown(names)}: the {AZURE_KINECT.n_joints} "
+                                f"Azure Kinect joint names", path=path)
+    order = []
+    for name in names:
+        k = AZURE_KINECT.joint_position(name)
+        if k is None:
+            raise ImportFormatError(f"joint_names: {_shown(name)} is not an Azure Kinect joint",
+                                    path=path)
+        if k in order:
+            raise ImportFormatError(f"joint_names: {name} appears twice", path=path)
+        order.append(k)
+    return np.argsort(np.array(order))  # file column of each layout joint
+
+
+def _azure_positions(record: dict, where: str, path: Path) -> np.ndarray:
+    """``(3, 32)`` millimetres of one body's ``joint_positions``; NaN for a null value."""
+    rows = record.get("joint_positions")
+    count = AZURE_KINECT.n_joints
+    if not isinstance(rows, list) or len(rows) != count:
+        found = len(rows) if isinstance(rows, list) else _shown(rows)
+        raise ImportFormatError(f"{where}: joint_positions needs {count} joints, found {found}",
+                                path=path)
+    if all(type(row) is list and len(row) == 3 and all(type(v) in (float, int) or v is None
+                                                        for v in row) for row in rows):
+        try:
+            values = np.array(rows, dtype=np.float64)
+            known = values[~np.isnan(values)]
+            if (np.abs(known) <= _AZURE_COORDINATE_LIMIT).all():
+                return values.T
+        except OverflowError:
+            pass
+    for k, row in enumerate(rows):  # find and name the faulty value
+        joint = f"{where}, joint {AZURE_KINECT.joints[k]}"
+        if not isinstance(row, list) or len(row) != 3:
+            raise ImportFormatError(f"{joint}: a position is [x, y, z], found {_shown(row)}",
+                                    path=path)
+        for axis, value in zip("xyz", row, strict=True):
+            if value is not None:
+                checked_number(value, axis, joint, path, low=-_AZURE_COORDINATE_LIMIT,
+                               high=_AZURE_COORDINATE_LIMIT)
+    raise ImportFormatError(f"{where}: joint_positions cannot be read",  # pragma: no cover
+                            path=path)
+
+
+#: Column names (as :func:`azure_column_key` spells them) of a body id, a time in microseconds
+#: and a frame number in Azure Kinect CSV exports.
+AZURE_CSV_BODY = ("BODY_ID", "BODYID", "ID")
+AZURE_CSV_TIME = ("TIMESTAMP_USEC", "TIMESTAMP_US", "TIME_USEC", "TIME_US", "TIMESTAMP", "TIME")
+AZURE_CSV_FRAME = ("FRAME_ID", "FRAME", "FRAMECOUNT", "FRAME_COUNT", "FRAME_NUMBER")
+#: Confidence level of a joint whose confidence column is absent while others are given: the
+#: level the current SDK reports for an observed joint (K4ABT_JOINT_CONFIDENCE_MEDIUM).
+AZURE_OBSERVED_LEVEL = 2
+
+
+def read_azure_csv(path: str | Path, body: int | None = None,
+                   fps: float | None = None) -> Session:
+    """Read an Azure Kinect body-tracking CSV: a header row, one row per frame and body.
+
+    Columns (names compared by :func:`azure_column_key`, any order, others ignored): ``<JOINT>_X,
+    <JOINT>_Y, <JOINT>_Z`` in millimetres, Azure camera axes, for the 25 joints that stand for
+    Kinect v2's (the clavicles, nose, eyes and ears may be absent); ``<JOINT>_CONFIDENCE``
+    (0..3) for any of them; a body id (``BodyID``, ``body_id``, ``id``), a time in microseconds
+    (``timestamp_usec``, ``Time``, ...) and a frame number (``frame_id``, ``FrameCount``, ...),
+    each optional. The chosen body's rows become the session's, in file order: ``frame`` from
+    the frame column (else 0, 1, ...), ``time_s`` from the time column minus its first value
+    (else ``(frame - first frame) / fps``, from ``--fps``). Joints go through
+    :data:`~imitate_eval.layouts.AZURE_KINECT`; a joint without confidence is tracked where it
+    has coordinates.
+    """
+    path = Path(path)
+    check_input_file(path, ImportFormatError)
+    kind = file_kind(path) or ".csv"
+    header = [name.strip() for name in next(csv.reader([first_text_line(
+        path, kind, ImportFormatError)]))]
+    keys = [azure_column_key(name) for name in header]
+    for k, key in enumerate(keys):
+        if key in keys[:k]:
+            raise ImportFormatError(f"header: column {header[k]} appears more than once (as "
+                                    f"{key})", path=path)
+    try:
+        raw = pd.read_csv(path, compression="gzip" if kind == ".csv.gz" else None,
+                          low_memory=False, skipinitialspace=True, encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise utf8_error(path, kind, ImportFormatError) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError, OverflowError,
+            OSError, EOFError, zlib.error) as exc:
+        raise ImportFormatError(f"not an Azure Kinect CSV ({brief(exc)})", path=path) from None
+    if len(raw) == 0:
+        raise ImportFormatError("has a header but no data rows", path=path)
+    raw.columns = [azure_column_key(name) for name in raw.columns]
+    positions = np.arange(len(raw))
+    args = (path, lambda i: f"data row {i + 1}", positions, ImportFormatError)
+
+    layout = AZURE_KINECT
+    used = sorted(set(layout.source_index[layout.source_index >= 0].tolist()))
+    needed = [f"{layout.joints[k]}_{axis}" for k in used for axis in "XYZ"]
+    missing = [name for name in needed if name not in raw.columns]
+    if missing:
+        shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6
+                                          else "")
+        raise ImportFormatError(f"missing required column{'s' if len(missing) > 1 else ''} "
+                                f"{shown} (an Azure Kinect CSV names each joint's X, Y, Z)",
+                                path=path)
+    n = len(raw)
+    points = np.full((n, layout.n_joints, 3), np.nan)
+    points[:, used] = _float_columns(raw, needed, *args).reshape(n, len(used), 3)
+    with_confidence = [k for k in used if f"{layout.joints[k]}_CONFIDENCE" in raw.columns]
+    confidence = None
+    if with_confidence:
+        confidence = np.full((n, layout.n_joints), AZURE_OBSERVED_LEVEL, dtype=np.int64)
+        confidence[:, with_confidence] = _integer_columns(
+            raw, [f"{layout.joints[k]}_CONFIDENCE" for k in with_confidence], *args,
+            allowed=tuple(range(len(layout.state_of_confidence))),
+            meaning="an Azure Kinect confidence level (0 none, 1 low, 2 medium, 3 high)")
+    points_m, joint_state = to_kinect_v2(layout, points, confidence)
+
+    def column(names: tuple[str, ...]) -> str | None:
+        return next((name for name in names if name in raw.columns), None)
+
+    body_column, time_column, frame_column = (column(AZURE_CSV_BODY), column(AZURE_CSV_TIME),
+                                              column(AZURE_CSV_FRAME))
+    if body_column is None:
+        if body not in (None, 0):
+            raise ImportFormatError(f"--body {body}: the file has no body id column (it holds "
+                                    f"one body, index 0)", path=path)
+        ids = np.zeros(n, dtype=np.int64)
+    else:
+        ids = _integer_columns(raw, [body_column], *args, limit=BODY_ID_LIMIT)[:, 0]
+    present = list(dict.fromkeys(ids.tolist()))
+    counted = (joint_state == TrackingState.TRACKED) & np.isfinite(points_m).all(axis=2)
+    tracked = [int(counted[ids == b].sum()) for b in present]
+    chosen = present[choose_body(present, tracked, body, path, "body id")]
+    rows = np.flatnonzero(ids == chosen)
+
+    if frame_column is not None:
+        frame = _integer_columns(raw, [frame_column], *args, limit=FRAME_LIMIT)[rows, 0]
+    else:
+        frame = np.arange(len(rows), dtype=np.int64)
+    if time_column is None:
+        time_s, time_name = _frames_per_second(frame, fps, path, "no time column")
+    else:
+        _no_fps(fps, f"the recording has its own times (column {time_column})", path)
+        stamp = _float_columns(raw, [time_column], *args)[rows, 0]
+        time_s, time_name = (stamp - stamp[0]) / AZURE_US_PER_S, f"{time_column} (µs)"
+    extra = {} if body_column is None else {"body_id": ids[rows]}
+    table = _wide_table(points_m[rows], joint_state[rows], frame=frame, time_s=time_s, **extra)
+    return session_from_frame(table, path, where=lambda i: f"data row {rows[i] + 1}",
+                              error=ImportFormatError, time_column=time_name)

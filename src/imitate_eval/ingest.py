@@ -7,9 +7,9 @@ optionally ``J_state`` for each of the 25 joints J of :data:`~imitate_eval.skele
 ``true_<robot joint>`` (radians) and ``body_id``. ``docs/session-format.md`` lists every column,
 its default and every check made here.
 
-:func:`read_session` also accepts the formats of :mod:`imitate_eval.importers` (NTU
-``.skeleton``, KinectReader CSV recognised by its content, Kinectron ``.json``), so any
-recording can be given to ``map`` directly.
+:func:`read_session` also accepts the formats of :mod:`imitate_eval.importers` (NTU RGB+D,
+KinectReader, Kinectron, node-kinect2 and ExerciseCheck, Azure Kinect JSON and CSV), each
+recognised by its content, so any recording can be given to ``map`` directly.
 
 Messages name rows as ``data row N``: the 1-based count of data rows in the file, the header not
 counted (CSV line N + 1). Importers name rows by their own convention (see importers.py).
@@ -104,6 +104,16 @@ def first_text_line(path: Path, kind: str,
 
     Raises ``error`` for binary content, a broken gzip stream or a file with only blank lines.
     """
+    lines = text_head_lines(path, kind, error)
+    if not lines:
+        raise error("file is empty", path=path)
+    return lines[0]
+
+
+def text_head_lines(path: Path, kind: str,
+                    error: type[SessionInputError] = SessionInputError) -> list[str]:
+    """The non-blank lines in the first 64 KiB of a (possibly gzip-compressed) text file (the
+    last one possibly cut); ``error`` for binary content or a broken gzip stream."""
     try:
         if kind == ".csv.gz":
             with gzip.open(path, "rb") as fh:
@@ -124,10 +134,7 @@ def first_text_line(path: Path, kind: str,
             raise error(f"not UTF-8 text: line {line}, byte {exc.start} cannot be decoded "
                         f"(binary file?)", path=path) from None
         text = head[: exc.start].decode("utf-8-sig")
-    for line in text.splitlines():
-        if line.strip():
-            return line
-    raise error("file is empty", path=path)
+    return [line for line in text.splitlines() if line.strip()]
 
 
 def brief(exc: BaseException, limit: int = 160) -> str:
@@ -167,15 +174,17 @@ def undecodable_position(path: Path, kind: str) -> tuple[int, int] | None:
         return None
 
 
-def read_session(path: str | Path, body: int | None = None) -> Session:
+def read_session(path: str | Path, body: int | None = None,
+                 fps: float | None = None) -> Session:
     """Read and validate a session file, or a recording in an importable format.
 
     Args:
-        path: ``.csv``, ``.csv.gz`` or ``.parquet`` in the contract's wide format; or an NTU
-            ``.skeleton``, a KinectReader CSV (recognised by its content: no header, 101 fields
-            and a trailing comma) or a Kinectron ``.json``.
+        path: a ``.csv``, ``.csv.gz``, ``.parquet``, ``.skeleton`` or ``.json`` file: a session
+            in the contract's wide format, or a recording of :mod:`imitate_eval.importers`. The
+            content decides which (:func:`imitate_eval.importers.detect_format`).
         body: the body to keep: a ``body_id`` value for session files; for recordings a body ID
             or an index, as :func:`imitate_eval.importers.import_recording` explains.
+        fps: the frame rate of a recording without timestamps; an error for a session file.
 
     Raises:
         SessionInputError: one line naming the file, row and/or column and the problem
@@ -191,15 +200,16 @@ def read_session(path: str | Path, body: int | None = None) -> Session:
             f"{', '.join(WIDE_SUFFIXES)} or an importable {', '.join(IMPORT_SUFFIXES)}",
             path=path)
     check_input_file(path)
-    if kind in IMPORT_SUFFIXES:
-        return importers.import_recording(path, body=body)
-    if kind == ".parquet":
+    fmt = importers.detect_format(path)
+    if fmt not in importers.SESSION_FORMATS:
+        return importers.read_recording(path, fmt, body=body, fps=fps)
+    if fps is not None:
+        raise SessionInputError(f"--fps {fps}: a session file has its own times (time_s, or "
+                                f"frame / 30); leave out --fps", path=path)
+    if fmt == "session-parquet":
         table = _read_parquet(path)
     else:
-        first_line = first_text_line(path, kind)
-        if importers.looks_like_kinectreader(first_line):
-            return importers.read_kinectreader(path, body=body)
-        _check_header(first_line, path)
+        _check_header(first_text_line(path, kind), path)
         table = _read_csv(path, kind)
     return session_from_frame(table, path, body=body)
 

@@ -448,10 +448,11 @@ def default_run_dir(session_path: Path) -> Path:
 
 def run_map(session_path: str | Path, *, robot: str = "nao", out: str | Path | None = None,
             config_path: str | Path | None = None, body: int | None = None,
-            variant: str = "galvvj", rerun: bool = False, figures: bool = True) -> MapOutcome:
+            variant: str = "galvvj", rerun: bool = False, figures: bool = True,
+            fps: float | None = None) -> MapOutcome:
     """Read, map, simulate, evaluate and write the run directory of one session (``rerun``:
     with the Rerun recording, which needs the optional rerun-sdk; ``figures=False``: the tables
-    only, see :func:`write_run`)."""
+    only, see :func:`write_run`; ``fps``: the frame rate of a recording without timestamps)."""
     from .ingest import read_session
     from .robot import load_robot
 
@@ -463,7 +464,7 @@ def run_map(session_path: str | Path, *, robot: str = "nao", out: str | Path | N
     session_path = Path(session_path)
     run_dir = check_run_destination(default_run_dir(session_path) if out is None else Path(out))
     config = load_config(config_path)
-    session = read_session(session_path, body=body)
+    session = read_session(session_path, body=body, fps=fps)
     check_run_destination(run_dir, session.n_frames)  # room for this many frames
     robot_model = load_robot(robot)
     result = run_pipeline(session, robot_model, config, variant=variant)
