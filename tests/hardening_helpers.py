@@ -42,6 +42,21 @@ def one_line_error(result, *fragments: str, code: int = 1) -> str:
     return line
 
 
+def import_error(path: Path, **kwargs) -> str:
+    """The one-line ImportFormatError of importing ``path`` (keyword arguments passed on); it
+    starts with the file's name."""
+    import pytest
+
+    from imitate_eval.errors import ImportFormatError
+    from imitate_eval.importers import import_recording
+
+    with pytest.raises(ImportFormatError) as info:
+        import_recording(path, **kwargs)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(str(path)), message
+    return message
+
+
 def short_table(n: int = 30) -> pd.DataFrame:
     """The first ``n`` frames of a shipped session as a wide-format table."""
     from imitate_eval.ingest import read_session, session_to_frame

@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hardening_helpers import WAVE, invoke, one_line_error
-from imitate_eval.errors import ImportFormatError
+from hardening_helpers import WAVE, import_error, invoke, one_line_error
 from imitate_eval.importers import import_recording
 from imitate_eval.ingest import read_session
 from imitate_eval.mapping import map_session
@@ -38,14 +37,6 @@ def frames() -> list[dict]:
 def points(b: int, f: int) -> np.ndarray:
     return np.stack([0.01 * J - 0.2 + 0.5 * b + 0.002 * f, 0.6 - 0.05 * J,
                      2.4 + 0.004 * J + 0.3 * b], axis=1)
-
-
-def import_error(path: Path, **kwargs) -> str:
-    with pytest.raises(ImportFormatError) as info:
-        import_recording(path, **kwargs)
-    message = str(info.value)
-    assert "\n" not in message and message.startswith(str(path)), message
-    return message
 
 
 def test_body_frames_one_row_per_frame_with_the_most_tracked_body():

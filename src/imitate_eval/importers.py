@@ -1066,14 +1066,15 @@ def read_azure_csv(path: str | Path, body: int | None = None,
         raise ImportFormatError(f"not an Azure Kinect CSV ({brief(exc)})", path=path) from None
     if len(raw) == 0:
         raise ImportFormatError("has a header but no data rows", path=path)
-    raw.columns = [azure_column_key(name) for name in raw.columns]
+    # Columns found by their compared spelling, named in messages as the file writes them.
+    named = {azure_column_key(name): name for name in raw.columns}
     positions = np.arange(len(raw))
     args = (path, lambda i: f"data row {i + 1}", positions, ImportFormatError)
 
     layout = AZURE_KINECT
     used = sorted(set(layout.source_index[layout.source_index >= 0].tolist()))
     needed = [f"{layout.joints[k]}_{axis}" for k in used for axis in "XYZ"]
-    missing = [name for name in needed if name not in raw.columns]
+    missing = [name for name in needed if name not in named]
     if missing:
         shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6
                                           else "")
@@ -1082,19 +1083,20 @@ def read_azure_csv(path: str | Path, body: int | None = None,
                                 path=path)
     n = len(raw)
     points = np.full((n, layout.n_joints, 3), np.nan)
-    points[:, used] = _float_columns(raw, needed, *args).reshape(n, len(used), 3)
-    with_confidence = [k for k in used if f"{layout.joints[k]}_CONFIDENCE" in raw.columns]
+    points[:, used] = _float_columns(raw, [named[key] for key in needed],
+                                     *args).reshape(n, len(used), 3)
+    with_confidence = [k for k in used if f"{layout.joints[k]}_CONFIDENCE" in named]
     confidence = None
     if with_confidence:
         confidence = np.full((n, layout.n_joints), AZURE_OBSERVED_LEVEL, dtype=np.int64)
         confidence[:, with_confidence] = _integer_columns(
-            raw, [f"{layout.joints[k]}_CONFIDENCE" for k in with_confidence], *args,
+            raw, [named[f"{layout.joints[k]}_CONFIDENCE"] for k in with_confidence], *args,
             allowed=tuple(range(len(layout.state_of_confidence))),
             meaning="an Azure Kinect confidence level (0 none, 1 low, 2 medium, 3 high)")
     points_m, joint_state = to_kinect_v2(layout, points, confidence)
 
-    def column(names: tuple[str, ...]) -> str | None:
-        return next((name for name in names if name in raw.columns), None)
+    def column(keys: tuple[str, ...]) -> str | None:
+        return next((named[key] for key in keys if key in named), None)
 
     body_column, time_column, frame_column = (column(AZURE_CSV_BODY), column(AZURE_CSV_TIME),
                                               column(AZURE_CSV_FRAME))

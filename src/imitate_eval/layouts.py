@@ -105,9 +105,17 @@ def to_kinect_v2(layout: SkeletonLayout, points: np.ndarray,
     index = layout.source_index
     has_source = index >= 0
     rotation = np.asarray(layout.axes_to_kinect, dtype=np.float64)
+    source = points[:, index[has_source]]
+    if (np.abs(rotation).sum(axis=1) == 1).all() and np.isin(rotation, (-1.0, 0.0, 1.0)).all():
+        # Axes swapped or turned round: exact, and an infinite value stays in its own axis
+        # (a product with the matrix would spread it as NaN into the others).
+        axis = np.abs(rotation).argmax(axis=1)
+        rotated = source[..., axis] * rotation[np.arange(3), axis]
+    else:
+        with np.errstate(invalid="ignore"):
+            rotated = source @ rotation.T  # R applied to every point
     points_m = np.full((n, N_JOINTS, 3), np.nan)
-    # (n, 25, 3) @ R.T applies R to every point; the unit is one multiplication.
-    points_m[:, has_source] = (points[:, index[has_source]] @ rotation.T) * layout.metres_per_unit
+    points_m[:, has_source] = rotated * layout.metres_per_unit
     state = np.zeros((n, N_JOINTS), dtype=np.int8)
     if confidence is not None and layout.state_of_confidence is not None:
         # The tracker's word stands, even for a missing coordinate: the session's checks then
