@@ -9,7 +9,9 @@ and the line.
 
 Inputs are valid files with hypothesis-chosen damage: cells replaced by hostile tokens (NaN,
 infinities, 1e400, 2**64, booleans, text, control and non-UTF-8 bytes), lines dropped, doubled or
-cut, columns of the wrong type, JSON values swapped for arbitrary JSON, random TOML documents.
+cut, columns of the wrong type, JSON values swapped for arbitrary JSON (Kinectron, node-kinect2
+body frames as a list, wrapped and as JSON text, Azure Kinect offline_processor), random TOML
+documents.
 The whole file runs in well under a minute (about 20 s on the 2-core development machine).
 """
 
@@ -231,24 +233,62 @@ def _replace(value, path, new):
     return value
 
 
+def _edited(document, edits):
+    """A copy of a JSON document with each (path, value) edit applied where it still fits."""
+    document = json.loads(json.dumps(document))
+    for path, new in edits:
+        try:
+            document = _replace(document, path, new)
+        except (KeyError, IndexError, TypeError):
+            pass  # an earlier edit removed that place
+    return document
+
+
+def _json_edits(document):
+    return st.lists(st.tuples(st.sampled_from(list(_paths(document))), json_values),
+                    min_size=1, max_size=3)
+
+
 KINECTRON_RECORDS = json.loads(KINECTRON.read_text())
-KINECTRON_PATHS = list(_paths(KINECTRON_RECORDS))
+NODE_KINECT2_FRAMES = json.loads((KINECTRON.parent / "node_kinect2_frames.json").read_text())
+AZURE_DOCUMENT = json.loads((KINECTRON.parent / "azure_offline.json").read_text())
+AZURE_CSV = (KINECTRON.parent / "azure_bodies.csv").read_text().splitlines()
+
+
+def _imports_cleanly(name: str, content: str | bytes, *args: str) -> None:
+    """``imitate-eval import`` of a file ``name`` holding ``content`` ends cleanly."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+        cli_ends_cleanly("import", path, "--out", Path(tmp) / "s.parquet", *args)
 
 
 @FUZZ
-@given(edits=st.lists(st.tuples(st.sampled_from(KINECTRON_PATHS), json_values), min_size=1,
-                      max_size=3))
+@given(edits=_json_edits(KINECTRON_RECORDS))
 def test_kinectron_json(edits):
-    records = json.loads(json.dumps(KINECTRON_RECORDS))
-    for path, new in edits:
-        try:
-            records = _replace(records, path, new)
-        except (KeyError, IndexError, TypeError):
-            pass  # an earlier edit removed that place
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "k.json"
-        path.write_text(json.dumps(records))
-        cli_ends_cleanly("import", path, "--out", Path(tmp) / "s.parquet")
+    _imports_cleanly("k.json", json.dumps(_edited(KINECTRON_RECORDS, edits)))
+
+
+@FUZZ
+@given(edits=_json_edits(NODE_KINECT2_FRAMES), wrap=st.sampled_from(["list", "object", "text"]),
+       fps=st.sampled_from([None, "30"]))
+def test_node_kinect2_json(edits, wrap, fps):
+    frames = _edited(NODE_KINECT2_FRAMES, edits)
+    document = {"list": frames, "object": {"bodyFrames": frames},
+                "text": {"bodyFrames": json.dumps(frames)}}[wrap]
+    _imports_cleanly("n.json", json.dumps(document), *(("--fps", fps) if fps else ()))
+
+
+@FUZZ
+@given(edits=_json_edits(AZURE_DOCUMENT))
+def test_azure_kinect_json(edits):
+    _imports_cleanly("a.json", json.dumps(_edited(AZURE_DOCUMENT, edits)))
+
+
+@FUZZ
+@given(data=damaged_lines(AZURE_CSV, ","))
+def test_azure_kinect_csv(data):
+    _imports_cleanly("a.csv", data)
 
 
 # --------------------------------------------------------------------------- configuration

@@ -9,6 +9,7 @@ concurrent runs) are in test_faults.py; the property-based fuzzer is test_fuzz.p
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -601,3 +602,149 @@ def test_a_run_folder_copied_is_checked_with_exit_0(tmp_path):
     shutil.copytree(run, tmp_path / "gold")
     result = _check(run, tmp_path / "gold")
     assert result.exit_code == 0 and "matches the golden outputs" in result.output
+
+
+# --------------------------------------------------------------------------- the newer readers
+# Every attack class above, on node-kinect2 body frames, Azure Kinect offline_processor JSON and
+# the Azure Kinect CSV export: each ends in one line that names the file, the place and the
+# problem, exit 1, nothing written.
+
+NODE_KINECT2 = KINECTRON.parent / "node_kinect2_frames.json"
+AZURE_JSON = KINECTRON.parent / "azure_offline.json"
+AZURE_CSV = KINECTRON.parent / "azure_bodies.csv"
+
+
+def _node_field(data, key):
+    return data[1]["bodies"][1], key, "frame 1: "
+
+
+def _node_coordinate(data, key):
+    return data[1]["bodies"][1]["joints"][5], "cameraY", "frame 1, joint ElbowLeft: cameraY "
+
+
+def _node_floor(data, key):
+    return data[1]["floorClipPlane"], "w", "frame 1: floorClipPlane.w "
+
+
+def _azure_field(data, key):
+    return data["frames"][1]["bodies"][0], key, "frame 1: "
+
+
+def _azure_frame_field(data, key):
+    return data["frames"][1], key, "frame 1: "
+
+
+def _azure_coordinate(data, key):
+    return data["frames"][1]["bodies"][0]["joint_positions"][6], 1, \
+        "frame 1, body 7, joint ELBOW_LEFT: y "
+
+
+#: (reader, fixture, extra arguments, where a value goes, what kind of value it is)
+JSON_PLACES = [
+    ("node-kinect2", NODE_KINECT2, ("--fps", "30"), _node_field, "trackingId", "id"),
+    ("node-kinect2", NODE_KINECT2, ("--fps", "30"), _node_field, "leftHandState", "state"),
+    ("node-kinect2", NODE_KINECT2, ("--fps", "30"), _node_coordinate, None, "coordinate"),
+    ("node-kinect2", NODE_KINECT2, ("--fps", "30"), _node_floor, None, "coordinate"),
+    ("azure-json", AZURE_JSON, (), _azure_field, "body_id", "id"),
+    ("azure-json", AZURE_JSON, (), _azure_frame_field, "timestamp_usec", "id"),
+    ("azure-json", AZURE_JSON, (), _azure_coordinate, None, "coordinate"),
+]
+#: hostile values and what the message says of each, by kind of value
+HOSTILE_JSON = {
+    "coordinate": [(float("inf"), "inf is not a finite number"), ("0.4", "'0.4' is not a number"),
+                   (True, "True is not a number"), (2**70, "is outside"),
+                   ([1.0], "(a JSON list) is not a number"),
+                   ({"x": 1}, "(a JSON dict) is not a number")],
+    "id": [(float("nan"), "nan is not a finite number"), (1.5, "1.5 is not a whole number"),
+           (2**70, "1180591620717411303424 is outside"), (-1, "-1 is outside"),
+           (False, "False is not a number"), ("abc", "'abc' is not a number")],
+    "state": [(7, "7 is outside [0, 4]"), (2.5, "2.5 is not a whole number"),
+              (float("inf"), "inf is not a finite number"), ("2", "'2' is not a number")],
+}
+
+
+@pytest.mark.parametrize("reader, fixture, extra, place, key, kind", JSON_PLACES,
+                         ids=[f"{p[0]}-{p[3].__name__}-{p[4]}" for p in JSON_PLACES])
+def test_hostile_numbers_in_the_newer_json_readers(tmp_path, reader, fixture, extra, place,
+                                                   key, kind):
+    for value, fragment in HOSTILE_JSON[kind]:
+        data = json.loads(fixture.read_text())
+        container, field, where = place(data, key)
+        container[field] = value
+        path = tmp_path / "r.json"
+        path.write_text(json.dumps(data))  # inf and nan as Infinity and NaN, as JS writers do
+        line = one_line_error(invoke("import", path, "--out", tmp_path / "s.parquet", *extra),
+                              fragment)
+        assert where in line, (reader, value, line)
+        assert not (tmp_path / "s.parquet").exists()
+
+
+@pytest.mark.parametrize("fixture, extra", [(NODE_KINECT2, ("--fps", "30")), (AZURE_JSON, ())],
+                         ids=["node-kinect2", "azure-json"])
+def test_damaged_json_documents(tmp_path, fixture, extra):
+    text = fixture.read_text()
+    path = tmp_path / "r.json"
+
+    def error(content: str, *fragments: str) -> None:
+        path.write_text(content)
+        one_line_error(invoke("import", path, "--out", tmp_path / "s.parquet", *extra),
+                       *fragments)
+        assert not (tmp_path / "s.parquet").exists()
+
+    error(text[: len(text) // 2], "not valid JSON:")  # truncated
+    error("", "file is empty")
+    error(" \n\t\n", "file is empty")
+    error(text.replace('"bodies": [', '"bodies": [], "bodies": [', 1)
+          .replace('"bodies":[', '"bodies":[],"bodies":[', 1),
+          "key 'bodies' appears twice in one JSON object")
+    error("[" * 100_000 + "]" * 100_000, "nested too deeply")
+    # JSON's overflowing literal is read as infinity, then refused
+    error(re.sub(r'("cameraY": |\[\s*)-?[0-9.]+', r"\g<1>1e400", text, count=1),
+          "inf is not a finite number")
+
+
+@pytest.mark.parametrize("cell, value, fragment", [
+    # data row 1 is the chosen body's first frame, data row 2 the other body's (a text cell
+    # anywhere is refused; the values of a body not imported are not used)
+    (("PELVIS_X", 1), "nan", "data row 1, joint SpineBase: coordinates (nan,"),
+    (("PELVIS_X", 1), "", "data row 1, joint SpineBase: coordinates (nan,"),
+    (("PELVIS_X", 1), "inf", "data row 1, joint SpineBase: coordinates (-inf,"),
+    (("PELVIS_X", 1), "1e400", "data row 1, joint SpineBase: coordinates (-inf,"),
+    (("PELVIS_X", 2), "abc", "data row 2, column PELVIS_X: 'abc' is not a number"),
+    (("PELVIS_X", 2), "true", "data row 2, column PELVIS_X: 'true' is not a number"),
+    (("PELVIS_X", 1), "1e300", "data row 1, column SpineBase_x: -1e+297 m is beyond 100 m"),
+    (("PELVIS_CONFIDENCE", 1), "nan", "data row 1, column PELVIS_CONFIDENCE: an empty cell is "
+                                      "not an integer"),
+    (("PELVIS_CONFIDENCE", 1), "9", "9 is not an Azure Kinect confidence level"),
+    (("BodyID", 3), str(2**70), "data row 3, column BodyID: 1180591620717411303424 is beyond"),
+    (("Time", 4), "-inf", "data row 4, column time_s: -inf is not a finite time"),
+])
+def test_hostile_cells_in_the_azure_csv(tmp_path, cell, value, fragment):
+    rows = [line.split(",") for line in AZURE_CSV.read_text().splitlines()]
+    column, row = cell
+    rows[row][rows[0].index(column)] = value
+    path = tmp_path / "a.csv"
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    one_line_error(invoke("import", path, "--out", tmp_path / "s.parquet"), fragment)
+    assert not (tmp_path / "s.parquet").exists()
+
+
+def test_damaged_azure_csv_files(tmp_path):
+    text = AZURE_CSV.read_text()
+    lines = text.splitlines()
+    path = tmp_path / "a.csv"
+
+    def error(content: str, *fragments: str) -> None:
+        path.write_text(content)
+        one_line_error(invoke("import", path, "--out", tmp_path / "s.parquet"), *fragments)
+        assert not (tmp_path / "s.parquet").exists()
+
+    error(text[: len(text) - 200], "data row 4")  # the last row cut short
+    error(lines[0] + "\n", "has a header but no data rows")
+    error(lines[0] + ",PELVIS_Y\n" + "\n".join(line + ",1" for line in lines[1:]) + "\n",
+          "header: column PELVIS_Y appears more than once")
+    error("\n".join([lines[0], lines[1], lines[2] + ",7,7"]) + "\n",
+          "not an Azure Kinect CSV (Error tokenizing data")
+    error("\n".join([lines[0], lines[1] + ",7,7", lines[2]]) + "\n",
+          f"data row 1: {len(lines[0].split(',')) + 2} fields, more than the header's")
+    error("\n".join([lines[0]] + lines[1:2] * 3) + "\n", "data row 2: time_s 0.0 is not greater")

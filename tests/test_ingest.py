@@ -296,6 +296,16 @@ def test_headerless_numbers_hint_at_the_missing_header(tmp_path):
     assert "line 1 holds numbers, not column names: the header row is missing" in error_of(path)
 
 
+def test_a_first_row_longer_than_the_header_is_not_taken_for_an_index(tmp_path):
+    # pandas would silently use the surplus fields as the row index and shift every column
+    lines = wide_table(3).to_csv(index=False).splitlines()  # coordinates only
+    lines[1] += ",0.5"
+    path = tmp_path / "long.csv"
+    path.write_text("\n".join(lines) + "\n")
+    assert error_of(path).endswith(f"data row 1: {len(lines[0].split(',')) + 1} fields, more "
+                                   f"than the header's {len(lines[0].split(','))}")
+
+
 def test_duplicated_header_column(tmp_path):
     table = wide_table(2)
     path = tmp_path / "dup.csv"

@@ -156,6 +156,9 @@ def read_recording(path: Path, fmt: str, body: int | None = None,
     fps = check_fps(fps, path)
     if fmt == "ntu":
         _no_fps(fps, "an NTU RGB+D recording has its own rate, 30 frames/s", path)
+        if file_kind(path) == ".csv.gz":
+            raise ImportFormatError("an NTU RGB+D recording compressed as .csv.gz: unpack it "
+                                    "(gunzip) and name it .skeleton", path=path)
         return read_ntu_skeleton(path, body=body)
     if fmt == "kinectreader":
         _no_fps(fps, "a KinectReader recording has its own timestamps", path)
@@ -263,13 +266,31 @@ def _wide_table(points_m: np.ndarray, joint_state: np.ndarray | None = None,
     return pd.DataFrame(data)
 
 
+class _RepeatedKey(Exception):
+    """A JSON object names a key twice (json.loads would silently keep the last value)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    result = dict(pairs)
+    if len(result) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise _RepeatedKey(key)
+            seen.add(key)
+    return result
+
+
 def read_json(path: Path) -> Any:
     """The parsed content of a JSON recording; one-line errors for text that is not UTF-8, is
-    not JSON or is nested too deeply to parse."""
+    not JSON, names a key twice in one object or is nested too deeply to parse."""
     try:
         opener = gzip.open if file_kind(path) == ".csv.gz" else open
         with opener(path, "rb") as fh:
-            return json.loads(fh.read())
+            return json.loads(fh.read(), object_pairs_hook=_unique_keys)
+    except _RepeatedKey as exc:
+        raise ImportFormatError(f"key {_shown(exc.args[0])} appears twice in one JSON object "
+                                f"(which value is meant?)", path=path) from None
     except UnicodeDecodeError:
         raise utf8_error(path, ".json", ImportFormatError) from None
     except json.JSONDecodeError as exc:
@@ -760,7 +781,10 @@ def _decoded_frames(value: Any, key: str, path: Path) -> Any:
             raise ImportFormatError(f"{key}: a string that is neither JSON nor deflated JSON",
                                     path=path) from None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
+    except _RepeatedKey as exc:
+        raise ImportFormatError(f"{key}: key {_shown(exc.args[0])} appears twice in one JSON "
+                                f"object", path=path) from None
     except json.JSONDecodeError as exc:
         raise ImportFormatError(f"{key}: not valid JSON: {exc.msg} (character {exc.pos})",
                                 path=path) from None
@@ -1066,6 +1090,9 @@ def read_azure_csv(path: str | Path, body: int | None = None,
         raise ImportFormatError(f"not an Azure Kinect CSV ({brief(exc)})", path=path) from None
     if len(raw) == 0:
         raise ImportFormatError("has a header but no data rows", path=path)
+    if not isinstance(raw.index, pd.RangeIndex):  # pandas took the surplus for an index
+        raise ImportFormatError(f"data row 1: {len(header) + raw.index.nlevels} fields, more "
+                                f"than the header's {len(header)}", path=path)
     # Columns found by their compared spelling, named in messages as the file writes them.
     named = {azure_column_key(name): name for name in raw.columns}
     positions = np.arange(len(raw))

@@ -305,6 +305,10 @@ def _read_csv(path: Path, kind: str) -> pd.DataFrame:
         raise SessionInputError(f"cannot be read ({brief(exc)})", path=path) from None
     if len(table) == 0:
         raise SessionInputError("has a header but no data rows", path=path)
+    if not isinstance(table.index, pd.RangeIndex):  # pandas took the surplus for an index
+        raise SessionInputError(f"data row 1: {len(table.columns) + table.index.nlevels} "
+                                f"fields, more than the header's {len(table.columns)}",
+                                path=path)
     return table
 
 
