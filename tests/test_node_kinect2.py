@@ -245,3 +245,18 @@ def test_cli_map_and_import_take_fps(tmp_path):
                        "Invalid value for '--fps'", code=2)
     one_line_error(invoke("map", WAVE, "--out", tmp_path / "run", "--fps", "30"),
                    "--fps 30.0: a session file has its own times")
+
+
+def test_exercisecheck_records_import_but_do_not_map(tmp_path):
+    """Without SpineShoulder (a point of the upper-torso frames) no frame can be mapped: import
+    converts such a recording, map refuses it before writing anything."""
+    session = dataclasses.replace(read_session(WAVE), face_angles_rad=None)
+    records = [frame["bodies"][2] for frame in node_kinect2_frames(session)]
+    for record in records:
+        record["joints"] = record["joints"][:20]
+    path = write_json(records, tmp_path / "ec.json")
+    result = invoke("import", path, "--out", tmp_path / "ec.parquet", "--fps", "30")
+    assert result.exit_code == 0, result.output
+    one_line_error(invoke("map", path, "--out", tmp_path / "run", "--fps", "30"),
+                   "no frame can be mapped")
+    assert not (tmp_path / "run").exists()
