@@ -203,6 +203,10 @@ def test_malformed_body_frames(tmp_path, change, message):
     ({"bodyFrames": 7}, "a JSON int: a node-kinect2 or Kinectron recording is a list of "
                         "frames or body records, or an object with bodyFrames"),
     ([3], "frame 0: a body record is a JSON object, found int"),
+    ([{"bodyFrames": []}, {"bodyFrames": []}], "frame 0: a trial (with bodyFrames): a file holds "
+                                               "one trial; its keys: 'bodyFrames'"),
+    ([{"userId": "u1", "date": 3}], "frame 0: neither a body frame (with bodies) nor a body "
+                                    "record (with joints); its keys: 'userId, date'"),
 ])
 def test_documents_that_hold_no_frames(tmp_path, document, message):
     path = write_json(document, tmp_path / "d.json")

@@ -672,8 +672,16 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
             if not isinstance(record, dict):
                 raise ImportFormatError(f"frame {f}: a body record is a JSON object, found "
                                         f"{type(record).__name__}", path=path)
-            if record.get("tracked", True) is not False:
-                records.append((f, record))
+            if record.get("tracked", True) is False:
+                continue
+            if "joints" not in record and not body_frames:
+                keys = ", ".join(str(k) for k in list(record)[:6]) or "none"
+                what = ("a trial (with bodyFrames): a file holds one trial" if any(
+                    key in record for key in BODY_FRAMES_KEYS) else "neither a body frame "
+                    "(with bodies) nor a body record (with joints)")
+                raise ImportFormatError(f"frame {f}: {what}; its keys: {_shown(keys)}",
+                                        path=path)
+            records.append((f, record))
 
     keys = [_body_key(f, record, path) for f, record in records]
     _no_body_twice([f for f, _ in records], keys, "trackingId", path)
