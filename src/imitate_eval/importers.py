@@ -18,6 +18,7 @@ Kinectron. ``docs/session-format.md`` documents every choice made here.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
@@ -36,12 +37,13 @@ from .ingest import (
     STATE_COLUMNS,
     brief,
     check_input_file,
+    check_session_values,
     file_kind,
     first_text_line,
     session_from_frame,
     utf8_error,
 )
-from .session import DEFAULT_FPS, Session
+from .session import DEFAULT_FPS, Session, make_session
 from .skeleton import KINECT_JOINTS, N_JOINTS, HandState, TrackingState
 
 #: KinectReader timestamps count hundred-nanosecond units (10,000,000 per second).
@@ -284,6 +286,9 @@ def read_ntu_skeleton(path: str | Path, body: int | None = None) -> Session:
     path = Path(path)
     check_input_file(path, ImportFormatError)
     first_text_line(path, ".skeleton", ImportFormatError)  # binary or blank content
+    plain = _read_plain_ntu_skeleton(path, body)
+    if plain is not None:
+        return plain
     try:
         # Column 0 holds counts, 17-digit body IDs (beyond float precision) and joint x: text.
         # Only a missing value is NA: a "nan" token is a value (its column is then read as
@@ -392,6 +397,122 @@ def read_ntu_skeleton(path: str | Path, body: int | None = None) -> Session:
                         body_id=np.full(n_frames, chosen, dtype=np.int64))
     return session_from_frame(table, path, where=lambda i: f"frame {i}",
                               error=ImportFormatError)
+
+
+#: Bytes of a plain NTU file (:func:`_read_plain_ntu_skeleton`): ASCII digits, signs, points,
+#: exponents, single spaces and newlines.
+_NTU_PLAIN_BYTES = b"0123456789+-.eE \n"
+#: The longest value of a plain file's joint lines (characters), and the exponents it may not
+#: have (9 or more, e.g. ``1e-09``). Within both, a value has at most 15 significant digits and
+#: its power of ten is exact in a double, so that pandas' reader (digits times or over a power
+#: of ten) rounds it correctly whatever the column's type, as in the general path.
+_NTU_PLAIN_VALUE_CHARS = 15
+_NTU_LARGE_EXPONENT = re.compile(rb"e[+-]?0*(?:9|[1-9][0-9])")
+_VALUE_BYTES_AS_X = bytes(c if c in b" \n" else ord("x") for c in range(256))
+_HAND_STATE_TOKENS = frozenset("01234")
+
+
+def _read_plain_ntu_skeleton(path: Path, body: int | None) -> Session | None:
+    """The session of a plainly written NTU file, read fast; None for any other file.
+
+    NTU RGB+D writes its files plainly: whole counts, one space between values, decimal
+    numbers. The general path below reads a file as one ragged table and converts it column by
+    column (pandas), which costs some 30 ms for a 3-s take: most of a batch session's reading
+    time. Here the counts and body lines (a few hundred) are walked in Python, and only the
+    joint lines, all of 12 values, go through pandas' compiled reader as one table; the
+    checks are those of the general path, array by array. Whatever is not plain (other
+    whitespace, text, ``nan``, a malformed count or block, a value the session checks would
+    refuse, a negative zero, a value of 16 characters or more, an exponent of 9 or more)
+    returns None, and the general path reads the file: it gives the same session for a plain
+    file, to the last bit, and names the first problem of any other.
+    """
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    if data.translate(None, _NTU_PLAIN_BYTES) or b"  " in data or b" \n" in data \
+            or b"\n " in data or data.startswith(b" "):
+        return None
+    lines = data.decode("ascii").split("\n")
+    while lines and not lines[-1]:
+        lines.pop()
+    n_lines = len(lines)
+    if not n_lines or not lines[0].isdigit() or int(lines[0]) == 0:
+        return None
+    n_frames = int(lines[0])
+    block_frame: list[int] = []
+    body_lines: list[list[str]] = []
+    joint_lines: list[str] = []
+    row = 1
+    for f in range(n_frames):
+        if row >= n_lines or not lines[row].isdigit():
+            return None
+        n_bodies = int(lines[row])
+        row += 1
+        for _ in range(n_bodies):
+            if row + _NTU_BODY_BLOCK > n_lines or lines[row + 1] != str(N_JOINTS):
+                return None
+            values = lines[row].split(" ")
+            if (len(values) != _NTU_BODY_FIELDS or not values[0].isdigit()
+                    or int(values[0]) >= 2**63 or values[3] not in _HAND_STATE_TOKENS
+                    or values[5] not in _HAND_STATE_TOKENS):
+                return None
+            block_frame.append(f)
+            body_lines.append(values)
+            joint_lines += lines[row + 2:row + _NTU_BODY_BLOCK]
+            row += _NTU_BODY_BLOCK
+    joint_text = "\n".join(joint_lines).encode("ascii")
+    if row != n_lines or not block_frame or not _plain_numbers(joint_text):
+        return None
+    try:
+        # pandas' compiled reader, as below, on the joint lines alone: every line must have
+        # the same number of values, each a number.
+        values = pd.read_csv(io.BytesIO(joint_text), sep=" ",
+                             header=None, dtype=np.float64, na_filter=False,
+                             engine="c").to_numpy()
+    except (ValueError, pd.errors.ParserError):
+        return None
+    if values.shape != (len(joint_lines), _NTU_JOINT_FIELDS) or (
+            (values == 0.0) & np.signbit(values)).any():
+        return None
+    joints = values.reshape(len(block_frame), N_JOINTS, _NTU_JOINT_FIELDS)
+    state_values = joints[:, :, 11]
+    if not np.isin(state_values, [int(s) for s in TrackingState]).all():
+        return None
+    frames = np.asarray(block_frame, dtype=np.int64)
+    body_ids = np.array([int(v[0]) for v in body_lines], dtype=np.int64)
+    if len(set(zip(block_frame, body_ids.tolist(), strict=True))) != len(block_frame):
+        return None  # a body twice in a frame
+    present = list(dict.fromkeys(body_ids.tolist()))
+    tracked = [int((state_values[body_ids == b] == TrackingState.TRACKED).sum()) for b in present]
+    chosen = present[choose_body(present, tracked, body, path, "bodyID")]
+    mine = np.flatnonzero(body_ids == chosen)
+    points_m = np.full((n_frames, N_JOINTS, 3), np.nan)
+    joint_state = np.full((n_frames, N_JOINTS), TrackingState.NOT_TRACKED, dtype=np.int8)
+    hand_state = np.full((n_frames, 2), HandState.NOT_TRACKED, dtype=np.int8)
+    points_m[frames[mine]] = joints[mine, :, :3]
+    joint_state[frames[mine]] = state_values[mine]
+    hand_state[frames[mine]] = [(int(body_lines[k][3]), int(body_lines[k][5])) for k in mine]
+    session = make_session(points_m, source=path, frame=np.arange(n_frames, dtype=np.int64),
+                           joint_state=joint_state, hand_state=hand_state, body_id=int(chosen))
+    check_session_values(session, lambda i: f"frame {i}", np.arange(n_frames),
+                         ImportFormatError, time_column=None)
+    return session
+
+
+def _plain_numbers(data: bytes) -> bool:
+    """Whether no value of ``data`` (plain text: values between single spaces or newlines) is
+    longer than _NTU_PLAIN_VALUE_CHARS or has a large exponent (_NTU_LARGE_EXPONENT)."""
+    # Every byte of a value as "x": a value too long is a run of x (a substring search in C).
+    if b"x" * (_NTU_PLAIN_VALUE_CHARS + 1) in data.translate(_VALUE_BYTES_AS_X):
+        return False
+    data = data.lower()
+    at = data.find(b"e")
+    while at >= 0:       # exponents are rare (values below 1e-4 in NTU's %g-style output)
+        if _NTU_LARGE_EXPONENT.match(data, at):
+            return False
+        at = data.find(b"e", at + 1)
+    return True
 
 
 def _ntu_numbers(raw: pd.DataFrame, first_numbers: np.ndarray, joint_rows: np.ndarray,
