@@ -311,12 +311,10 @@ def _flat(key: str, value: Any) -> dict[str, Any]:
     return {key: _as_number(value)}
 
 
-def _evaluated_frames(frames: pd.DataFrame) -> int:
+def _evaluated_frames(frames) -> int:
     """Frames the figures are taken over: those flagged ``evaluated`` (False while the robot
     settles from its initial posture); every frame where the table has no such column."""
-    if "evaluated" in frames.columns:
-        return int(np.count_nonzero(frames["evaluated"].to_numpy(dtype=bool)))
-    return len(frames)
+    return int(np.count_nonzero(pipeline.evaluated_mask(frames)))
 
 
 def result_row(result) -> dict[str, Any]:
@@ -334,22 +332,28 @@ def result_row(result) -> dict[str, Any]:
         of the ground-truth table (``truth_error_table``) its figures as ``joint_<J>_<column>``
         and ``truth_<J>_<column>``.
     """
-    from .report import joint_error_table, truth_error_table
+    from .report import (
+        JOINT_ERROR_COLUMNS,
+        TRUTH_ERROR_COLUMNS,
+        joint_error_rows,
+        truth_error_rows,
+    )
 
     row: dict[str, Any] = {}
     for key, value in result.summary.items():
         if key in _SUMMARY_SKIPPED:
             continue
         row.update(_flat(key, value))
-    row.setdefault("evaluated_frames", _evaluated_frames(result.frames))
-    row["mean_joint_error_rad"], row["max_joint_error_rad"] = compare.joint_errors(result.frames)
-    for prefix, table in (("joint", joint_error_table(result.frames)),
-                          ("truth", truth_error_table(result.frames))):
-        # Column by column (DataFrame.to_dict builds a Series per row: ~5 ms a table).
-        joints = table["joint"].tolist()
-        for column in table.columns.drop("joint"):
-            row.update({f"{prefix}_{joint}_{column}": value
-                        for joint, value in zip(joints, table[column].tolist(), strict=True)})
+    # The frames' columns as arrays where the run has them (pandas costs ~50 us a column).
+    frames = result.frames if result.columns is None else result.columns
+    row.setdefault("evaluated_frames", _evaluated_frames(frames))
+    row["mean_joint_error_rad"], row["max_joint_error_rad"] = compare.joint_errors(frames)
+    for prefix, names, rows in (("joint", JOINT_ERROR_COLUMNS, joint_error_rows(frames)),
+                                ("truth", TRUTH_ERROR_COLUMNS, truth_error_rows(frames))):
+        # The tables' rows as tuples (a DataFrame of them costs ~5 ms), column by column.
+        for k, column in enumerate(names):
+            if column != "joint":
+                row.update({f"{prefix}_{values[0]}_{column}": values[k] for values in rows})
     return row
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,6 +31,10 @@ if TYPE_CHECKING:
     from .robot import Robot
     from .similarity import SimilarityResult
     from .simulate import SimulationResult
+
+#: A frames table, or its columns as arrays (:attr:`RunResult.columns`): the functions below
+#: that take one read either alike (``name in frames``, ``frames[name]``, iterating the names).
+FrameColumns = pd.DataFrame | Mapping[str, np.ndarray]
 
 #: Mapping variants by name (the compare command's ``--variants``).
 VARIANTS = ("galvvj", "single-torso", "world-frame", "ik")
@@ -70,6 +75,9 @@ class RunResult:
     summary: dict[str, Any]
     floor: Floor | None = None
     levelled: Session | None = None   # the session in the floor's levelled frame
+    #: ``frames``' columns as numpy arrays, in its order (what the figures are computed from:
+    #: pandas spends some 50 us on every column it hands out, a dict a few nanoseconds).
+    columns: Mapping[str, np.ndarray] | None = None
 
 
 def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *,
@@ -93,13 +101,15 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
                           frame_numbers=session.frame)
     similarity = evaluate_similarity(robot, simulation.q, levelled.points_m,
                                      AngleRules.from_config(config.mapping))
-    frames = frames_table(session, mapping, plan, simulation, similarity)
-    frames["evaluated"] = evaluated_frames(frames, config.evaluation)
-    frames = with_robot_dynamics(frames, robot, config, simulation.q)
-    summary = summarize(session, robot, config, variant, mapping, simulation, frames)
+    # The frames table's columns as arrays first; every figure is taken from them, and the
+    # DataFrame is built once, at the end.
+    columns = frame_columns(session, mapping, plan, simulation, similarity)
+    columns["evaluated"] = evaluated_frames(columns, config.evaluation)
+    columns.update(robot_dynamics_columns(columns, robot, config, simulation.q))
+    summary = summarize(session, robot, config, variant, mapping, simulation, columns)
     summary["floor"] = floor.describe()
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
-                     frames, summary, floor, levelled)
+                     pd.DataFrame(columns), summary, floor, levelled, columns)
 
 
 def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
@@ -123,7 +133,15 @@ def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
 
 def frames_table(session: Session, mapping: MappingResult, plan: ModePlan,
                  simulation: SimulationResult, similarity: SimilarityResult) -> pd.DataFrame:
-    """The ``frames.parquet`` table: one row per input frame, in input order."""
+    """The ``frames.parquet`` table: one row per input frame, in input order (without the
+    ``evaluated`` flags and the robot's dynamics, which :func:`run_pipeline` adds)."""
+    return pd.DataFrame(frame_columns(session, mapping, plan, simulation, similarity))
+
+
+def frame_columns(session: Session, mapping: MappingResult, plan: ModePlan,
+                  simulation: SimulationResult, similarity: SimilarityResult
+                  ) -> dict[str, np.ndarray]:
+    """The columns of :func:`frames_table`, in its order, as arrays."""
     columns: dict[str, Any] = {
         "frame": session.frame,
         "time_s": session.time_s,
@@ -156,19 +174,24 @@ def frames_table(session: Session, mapping: MappingResult, plan: ModePlan,
     columns["foot_height_diff_m"] = plan.foot_height_diff_m
     columns.update(walk_command_columns(session.frame, plan.walk_commands))
     columns.update(simulation.fallback_columns())
-    return pd.DataFrame(columns)
+    return columns
 
 
 def with_robot_dynamics(frames: pd.DataFrame, robot, config: Config,
                         q_batch: np.ndarray) -> pd.DataFrame:
     """``frames`` with each frame's floating base (``replay.BASE_POSE_COLUMNS``, from which
     ``report`` redraws the robot) and the ZMP columns (``zmp.ZMP_COLUMNS``) appended."""
+    return frames.assign(**robot_dynamics_columns(frames, robot, config, q_batch))
+
+
+def robot_dynamics_columns(frames: FrameColumns, robot, config: Config,
+                           q_batch: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns :func:`with_robot_dynamics` appends, of a frames table or its columns."""
     from .replay import base_pose_columns
     from .zmp import run_zmp_columns
 
-    frames = frames.assign(**base_pose_columns(q_batch))
-    return frames.assign(**run_zmp_columns(frames, robot, config.balance.support_polygon,
-                                           q_batch))
+    return {**base_pose_columns(q_batch),
+            **run_zmp_columns(frames, robot, config.balance.support_polygon, q_batch)}
 
 
 def walk_command_columns(frame: np.ndarray, commands: pd.DataFrame) -> dict[str, np.ndarray]:
@@ -200,7 +223,26 @@ def angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(d - 2.0 * np.pi * np.round(d / (2.0 * np.pi)))
 
 
-def evaluated_frames(frames: pd.DataFrame, evaluation: EvaluationConfig) -> np.ndarray:
+def column(frames: FrameColumns, name: str, dtype=float) -> np.ndarray:
+    """One column of a frames table (or of its columns) as an array of ``dtype``."""
+    return np.asarray(frames[name], dtype=dtype)
+
+
+def n_rows(frames: FrameColumns) -> int:
+    """The number of frames of a frames table (or of its columns)."""
+    if isinstance(frames, pd.DataFrame):
+        return len(frames)
+    return len(next(iter(frames.values()), ()))
+
+
+def evaluated_mask(frames: FrameColumns) -> np.ndarray:
+    """``(n,)`` bool: the ``evaluated`` column, or every frame of a table without one."""
+    if "evaluated" not in frames:
+        return np.ones(n_rows(frames), dtype=bool)
+    return column(frames, "evaluated", bool)
+
+
+def evaluated_frames(frames: FrameColumns, evaluation: EvaluationConfig) -> np.ndarray:
     """``(n,)`` bool: the frames that measure the imitation (the ``evaluated`` column).
 
     The robot starts in its initial posture (paper 3.2), not the demonstrator's first pose; the
@@ -210,18 +252,18 @@ def evaluated_frames(frames: pd.DataFrame, evaluation: EvaluationConfig) -> np.n
     on the targets they are seldom all that close at once). Evaluation starts at the last of
     those frames, or ``evaluation.max_settle_s`` after the first frame if that is earlier.
     """
-    n = len(frames)
+    n = n_rows(frames)
     if n == 0:
         return np.zeros(0, dtype=bool)
-    joints = [c[len("robot_"):] for c in frames.columns if c.startswith("robot_")
+    joints = [c[len("robot_"):] for c in frames if c.startswith("robot_")
               and f"target_{c[len('robot_'):]}" in frames
               and any(key in c for key in _SETTLING_JOINT_KEYS)]
-    time_s = frames["time_s"].to_numpy(dtype=float)
+    time_s = column(frames, "time_s")
     limit = int(np.searchsorted(time_s, time_s[0] + evaluation.max_settle_s - 1e-12))
     start = min(limit, n - 1) if n else 0
     if joints:
-        error = angle_error(frames[[f"robot_{j}" for j in joints]].to_numpy(dtype=float),
-                            frames[[f"target_{j}" for j in joints]].to_numpy(dtype=float))
+        error = angle_error(_columns(frames, [f"robot_{j}" for j in joints]),
+                            _columns(frames, [f"target_{j}" for j in joints]))
         with np.errstate(invalid="ignore"):
             close = error <= evaluation.settle_tolerance_rad
         reached = close.any(axis=0)
@@ -234,6 +276,13 @@ def evaluated_frames(frames: pd.DataFrame, evaluation: EvaluationConfig) -> np.n
     return out
 
 
+def _columns(frames: FrameColumns, names: list[str],
+             rows: np.ndarray | None = None) -> np.ndarray:
+    """``(n, len(names))`` float columns of a frames table, of the ``rows`` (mask) if given."""
+    stacked = np.column_stack([column(frames, name) for name in names])
+    return stacked if rows is None else stacked[rows]
+
+
 def evaluated_rows(frames: pd.DataFrame) -> pd.DataFrame:
     """The evaluated frames of a frames table (all frames of a table without the column)."""
     if "evaluated" not in frames:
@@ -241,24 +290,24 @@ def evaluated_rows(frames: pd.DataFrame) -> pd.DataFrame:
     return frames[frames["evaluated"].to_numpy(dtype=bool)]
 
 
-def angle_differences(frames: pd.DataFrame, prefix: str, other: str) -> tuple[float, float]:
+def angle_differences(frames: FrameColumns, prefix: str, other: str) -> tuple[float, float]:
     """Mean and maximum ``|<prefix>J - <other>J|`` (rad, :func:`angle_error`) over the evaluated
     frames and the joints J that have both columns; NaN where none has both or no difference
     is finite."""
-    frames = evaluated_rows(frames)
-    joints = [c[len(other):] for c in frames.columns
+    rows = evaluated_mask(frames)
+    joints = [c[len(other):] for c in frames
               if c.startswith(other) and f"{prefix}{c[len(other):]}" in frames]
     if not joints:
         return math.nan, math.nan
-    diffs = angle_error(frames[[f"{prefix}{j}" for j in joints]].to_numpy(dtype=float),
-                        frames[[f"{other}{j}" for j in joints]].to_numpy(dtype=float))
+    diffs = angle_error(_columns(frames, [f"{prefix}{j}" for j in joints], rows),
+                        _columns(frames, [f"{other}{j}" for j in joints], rows))
     diffs = diffs[np.isfinite(diffs)]
     if diffs.size == 0:
         return math.nan, math.nan
     return float(diffs.mean()), float(diffs.max())
 
 
-def truth_errors(frames: pd.DataFrame) -> tuple[float, float]:
+def truth_errors(frames: FrameColumns) -> tuple[float, float]:
     """Mean and maximum |target_J - true_J| over the joints that have ground truth (NaN if none)."""
     return angle_differences(frames, "target_", "true_")
 
@@ -280,21 +329,24 @@ def _finite_or_none(value: float) -> float | None:
 
 def summarize(session: Session, robot: Robot, config: Config, variant: str,
               mapping: MappingResult, simulation: SimulationResult,
-              frames: pd.DataFrame) -> dict[str, Any]:
-    """The ``summary.json`` figures of the contract, plus settings and versions."""
+              frames: FrameColumns) -> dict[str, Any]:
+    """The ``summary.json`` figures of the contract, plus settings and versions (``frames``:
+    the frames table or its columns)."""
     from .zmp import zmp_summary
 
     truth_mean, truth_max = truth_errors(frames)
     n_steps = int(simulation.n_steps)
-    judged = evaluated_rows(frames)
-    settled = (int(np.argmax(frames["evaluated"].to_numpy())) if "evaluated" in frames
-               and frames["evaluated"].any() else len(frames))
+    judged = evaluated_mask(frames)
+    settled = (int(np.argmax(judged)) if "evaluated" in frames and judged.any()
+               else n_rows(frames))
     time_s = np.asarray(session.time_s, dtype=float)
 
-    def stat(column: str, reduce) -> float | None:
-        values = judged[column].to_numpy(dtype=float)
+    def stat(name: str, reduce) -> float | None:
+        values = column(frames, name)[judged]
         values = values[np.isfinite(values)]
         return _finite_or_none(float(reduce(values))) if values.size else None
+
+    modes, counts = np.unique(column(frames, "mode", object).astype(str), return_counts=True)
 
     return {
         "session": session.source.name,
@@ -302,12 +354,13 @@ def summarize(session: Session, robot: Robot, config: Config, variant: str,
         "robot": robot.name,
         "frames": int(session.n_frames),
         "valid_frames": int(np.count_nonzero(mapping.valid)),
-        "evaluated_frames": int(len(judged)),
+        "evaluated_frames": int(np.count_nonzero(judged)),
         "settling_frames": int(settled),
         "settling_time_s": (float(time_s[settled] - time_s[0]) if settled < len(time_s)
                             else None),
-        "ill_conditioned_frames": int(np.count_nonzero(frames["ill_conditioned"])),
-        "jump_limited_frames": int(np.count_nonzero(frames["jump_limited"])),
+        "ill_conditioned_frames": int(np.count_nonzero(column(frames, "ill_conditioned",
+                                                             bool))),
+        "jump_limited_frames": int(np.count_nonzero(column(frames, "jump_limited", bool))),
         "duration_s": float(session.time_s[-1] - session.time_s[0]) if session.n_frames else 0.0,
         "mean_wbf": stat("wbf", np.mean),
         "mean_llf": stat("llf", np.mean),
@@ -319,9 +372,9 @@ def summarize(session: Session, robot: Robot, config: Config, variant: str,
         "clarabel_share": (simulation.clarabel_steps / n_steps) if n_steps else 0.0,
         "fallbacks": simulation.fallbacks.to_dict(),
         "min_com_margin_m": _finite_or_none(float(np.nanmin(simulation.com_margin_m))),
-        "walks": int((frames["walk_command"] >= 0).sum()),
+        "walks": int(np.count_nonzero(column(frames, "walk_command", np.int64) >= 0)),
         **zmp_summary(frames),
-        "frames_by_mode": {m: int(c) for m, c in sorted(frames["mode"].value_counts().items())},
+        "frames_by_mode": {str(m): int(c) for m, c in zip(modes, counts, strict=True)},
         "truth_mean_abs_error_rad": _finite_or_none(truth_mean),
         "truth_max_abs_error_rad": _finite_or_none(truth_max),
         "mapping_us_per_frame": float(mapping.mapping_us_per_frame),

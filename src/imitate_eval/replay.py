@@ -201,7 +201,7 @@ def replay(frames: pd.DataFrame, robot, kind: str = "fsr",
                        else np.empty((len(q), 0, 3)),
                        keypoint_names=tuple(robot.keypoint_names),
                        sole_corners_m=corners, sole_height_m=origins[:, :, 2],
-                       polygons=support_polygons(corners, frames["support"].to_numpy()))
+                       polygons=support_polygons(corners, np.asarray(frames["support"])))
 
 
 __all__ = ["BASE_POSE_COLUMNS", "RobotReplay", "base_pose_columns", "configurations",

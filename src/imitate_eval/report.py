@@ -90,22 +90,21 @@ _FIGURE_DPI = 100
 def driven_joints(frames: pd.DataFrame) -> list[str]:
     """Joints with both ``robot_J`` and ``human_J`` columns: key joints in Table-1 order first,
     then the others in the order of their ``robot_J`` columns."""
-    have = [c[len("robot_"):] for c in frames.columns
-            if c.startswith("robot_") and f"human_{c[len('robot_'):]}" in frames.columns]
+    have = [c[len("robot_"):] for c in frames
+            if c.startswith("robot_") and f"human_{c[len('robot_'):]}" in frames]
     key = [j for j in KEY_JOINTS if j in have]
     return key + [j for j in have if j not in KEY_JOINTS]
 
 
 def phase_letters(modes: Iterable[Any]) -> np.ndarray:
     """``(n,)`` Table-1 letters of the frames' modes; an unknown mode is a RunDirectoryError."""
-    modes = pd.Series(list(modes), dtype=object)
-    letters = modes.map(PHASE_LETTER)
-    unknown = np.flatnonzero(letters.isna().to_numpy())
-    if unknown.size:
-        row = int(unknown[0])
+    modes = list(modes)
+    letters = [PHASE_LETTER.get(mode) if isinstance(mode, str) else None for mode in modes]
+    if None in letters:
+        row = letters.index(None)
         raise RunDirectoryError(f"{FRAMES_FILE} row {row}: mode {modes[row]!r} is not one of "
                                 f"{', '.join(PHASE_LETTER)}")
-    return letters.to_numpy(dtype=object)
+    return np.array(letters, dtype=object)
 
 
 def _abs_error_stats(errors_rad: np.ndarray) -> tuple[float, float, int | None, int]:
@@ -140,28 +139,34 @@ def joint_error_table(frames: pd.DataFrame) -> pd.DataFrame:
         the robot still settles from its initial posture (``evaluated`` false) are left out.
         Differences of angles are taken the shorter way round (:func:`pipeline.angle_error`).
     """
-    from .pipeline import angle_error, evaluated_rows
+    table = pd.DataFrame(joint_error_rows(frames), columns=list(JOINT_ERROR_COLUMNS))
+    return table.astype({"frames_compared": "int64", "frames_skipped": "int64"})
 
-    frames = evaluated_rows(frames)
-    letters = phase_letters(frames["mode"])
-    time_s = frames["time_s"].to_numpy(dtype=float)
+
+def joint_error_rows(frames: pd.DataFrame) -> list[tuple]:
+    """The rows of :func:`joint_error_table`, as tuples of its columns (``frames``: the table or
+    a mapping of its columns, ``pipeline.RunResult.columns``; a batch row needs no DataFrame)."""
+    from .pipeline import angle_error, column, evaluated_mask
+
+    judged = evaluated_mask(frames)
+    letters = phase_letters(column(frames, "mode", object)[judged])
+    time_s = column(frames, "time_s")[judged]
     rows = []
     for joint in driven_joints(frames):
-        robot = frames[f"robot_{joint}"].to_numpy(dtype=float)
-        human = frames[f"human_{joint}"].to_numpy(dtype=float)
+        robot = column(frames, f"robot_{joint}")[judged]
+        human = column(frames, f"human_{joint}")[judged]
         mean, peak, row, n = _abs_error_stats(angle_error(robot, human))
         split = []
         if f"target_{joint}" in frames:
-            target = frames[f"target_{joint}"].to_numpy(dtype=float)
+            target = column(frames, f"target_{joint}")[judged]
             for a, b in ((human, target), (target, robot)):
                 split += list(_abs_error_stats(angle_error(a, b))[:2])
         else:
             split = [math.nan] * 4
         rows.append((joint, mean, peak, "" if row is None else letters[row],
                      math.nan if row is None else float(time_s[row]), *split, n,
-                     len(frames) - n))
-    table = pd.DataFrame(rows, columns=list(JOINT_ERROR_COLUMNS))
-    return table.astype({"frames_compared": "int64", "frames_skipped": "int64"})
+                     len(time_s) - n))
+    return rows
 
 
 def truth_error_table(frames: pd.DataFrame) -> pd.DataFrame:
@@ -172,27 +177,32 @@ def truth_error_table(frames: pd.DataFrame) -> pd.DataFrame:
     frames; NaN frames are skipped. Joints in the same order as :func:`joint_error_table`;
     empty when there is no ``true_J``.
     """
-    from .pipeline import angle_error, evaluated_rows
+    table = pd.DataFrame(truth_error_rows(frames), columns=list(TRUTH_ERROR_COLUMNS))
+    return table.astype({"frames_compared": "int64"})
 
-    frames = evaluated_rows(frames)
-    truth = [c[len("true_"):] for c in frames.columns if c.startswith("true_")]
+
+def truth_error_rows(frames: pd.DataFrame) -> list[tuple]:
+    """The rows of :func:`truth_error_table` as tuples (as :func:`joint_error_rows`)."""
+    from .pipeline import angle_error, column, evaluated_mask
+
+    judged = evaluated_mask(frames)
+    truth = [c[len("true_"):] for c in frames if c.startswith("true_")]
     ordered = [j for j in KEY_JOINTS if j in truth] + [j for j in truth if j not in KEY_JOINTS]
     rows = []
     for joint in ordered:
-        true = frames[f"true_{joint}"].to_numpy(dtype=float)
+        true = column(frames, f"true_{joint}")[judged]
         stats = []
         compared = 0
         for prefix in ("target_", "robot_"):
-            if f"{prefix}{joint}" in frames.columns:
+            if f"{prefix}{joint}" in frames:
                 mean, peak, _, n = _abs_error_stats(
-                    angle_error(frames[f"{prefix}{joint}"].to_numpy(dtype=float), true))
+                    angle_error(column(frames, f"{prefix}{joint}")[judged], true))
                 compared = max(compared, n)
             else:
                 mean, peak = math.nan, math.nan
             stats += [mean, peak]
         rows.append((joint, *stats, compared))
-    table = pd.DataFrame(rows, columns=list(TRUTH_ERROR_COLUMNS))
-    return table.astype({"frames_compared": "int64"})
+    return rows
 
 
 def phase_similarity_table(frames: pd.DataFrame) -> pd.DataFrame:

@@ -148,13 +148,14 @@ def zmp_columns(time_s: np.ndarray, mode: Sequence[Any], com_m: np.ndarray,
 def run_zmp_columns(frames: pd.DataFrame, robot, kind: str,
                     q_batch: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """:func:`zmp_columns` of a frames table (``time_s``, ``mode``, ``support``, ``com_*_m``,
-    the robot's configuration), the support polygons rebuilt by :func:`imitate_eval.replay.replay`
-    with the run's polygon ``kind``; ``q_batch`` (n, nq) when already at hand."""
+    the robot's configuration; or a mapping of those columns, with ``q_batch``), the support
+    polygons rebuilt by :func:`imitate_eval.replay.replay` with the run's polygon ``kind``;
+    ``q_batch`` (n, nq) when already at hand."""
     from .replay import replay
 
     polygons = replay(frames, robot, kind, q_batch, keypoints=False).polygons
-    com = frames[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
-    return zmp_columns(frames["time_s"].to_numpy(dtype=float), frames["mode"], com, polygons)
+    com = np.column_stack([np.asarray(frames[f"com_{axis}_m"], dtype=float) for axis in "xyz"])
+    return zmp_columns(np.asarray(frames["time_s"], dtype=float), frames["mode"], com, polygons)
 
 
 def _runs(mask: np.ndarray) -> int:
@@ -164,7 +165,7 @@ def _runs(mask: np.ndarray) -> int:
 
 
 def zmp_summary(frames: pd.DataFrame) -> dict[str, Any]:
-    """summary.json figures of the ZMP columns of a frames table.
+    """summary.json figures of the ZMP columns of a frames table (or a mapping of its columns).
 
     Frames with an ``evaluated`` column that is false (the robot settling from its initial
     posture) are left out, as are frames without a ZMP (walking).
@@ -176,10 +177,10 @@ def zmp_summary(frames: pd.DataFrame) -> dict[str, Any]:
         ``max_zmp_outside_m`` (the farthest the ZMP got outside, 0 when it never left) and
         ``max_zmp_outside_time_s`` (when; None when it never left).
     """
-    margin = frames["zmp_margin_m"].to_numpy(dtype=float)
+    margin = np.asarray(frames["zmp_margin_m"], dtype=float)
     used = np.isfinite(margin)
-    if "evaluated" in frames.columns:
-        used &= frames["evaluated"].to_numpy(dtype=bool)
+    if "evaluated" in frames:
+        used &= np.asarray(frames["evaluated"], dtype=bool)
     outside = used & (margin < 0)
     summary: dict[str, Any] = {
         "zmp_frames": int(np.count_nonzero(used)),
@@ -192,7 +193,7 @@ def zmp_summary(frames: pd.DataFrame) -> dict[str, Any]:
     if outside.any():
         worst = int(np.flatnonzero(outside)[np.argmin(margin[outside])])
         summary["max_zmp_outside_m"] = float(-margin[worst])
-        summary["max_zmp_outside_time_s"] = float(frames["time_s"].to_numpy(dtype=float)[worst])
+        summary["max_zmp_outside_time_s"] = float(np.asarray(frames["time_s"], dtype=float)[worst])
     return summary
 
 
