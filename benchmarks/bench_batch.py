@@ -230,15 +230,17 @@ def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
             stamps.append(time.process_time())
             similarity = evaluate_similarity(robot, sim.q, levelled.points_m, rules)
             stamps.append(time.process_time())
-            frames = pipeline.frames_table(session, mapping, plan, sim, similarity)
-            frames["evaluated"] = pipeline.evaluated_frames(frames, config.evaluation)
-            frames = pipeline.with_robot_dynamics(frames, robot, config, sim.q)
+            columns = pipeline.frame_columns(session, mapping, plan, sim, similarity)
+            columns["evaluated"] = pipeline.evaluated_frames(columns, config.evaluation)
+            columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q))
+            frames = pd.DataFrame(columns)
             stamps.append(time.process_time())
-            summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, frames)
+            summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, columns)
             summary["floor"] = floor.describe()
             stamps.append(time.process_time())
             result_row(pipeline.RunResult(session, robot, config, "galvvj", mapping, plan, sim,
-                                          similarity, frames, summary, floor, levelled))
+                                          similarity, frames, summary, floor, levelled,
+                                          columns))
             stamps.append(time.process_time())
             if rep:  # the first pass warms up
                 for name, before, after in zip(names, stamps[:-1], stamps[1:], strict=True):

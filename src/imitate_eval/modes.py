@@ -390,8 +390,14 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
     loop_points_m = points_m[loop_rows]
     loop_diff_m = diff_m[loop_rows]
     loop_time_s = session.time_s[loop_rows]
-    loop_feet_moved_m = _displacement_since_last_seen(loop_points_m)
+    # Whether a foot moved farther than d0' since the loop that last saw it: an unknown
+    # displacement (foot never seen before) forbids nothing.
+    loop_moved_too_far = (np.nan_to_num(_displacement_since_last_seen(loop_points_m)).max(
+        axis=1) > modes.d0_prime_m).tolist()
     loop_is_locomotion_start = np.arange(n_loops) % loops_per_locomotion == 0
+    # The loop below runs on Python floats and bools (the same comparisons; no numpy scalars).
+    loop_diffs_m = loop_diff_m.tolist()
+    loop_times_s = loop_time_s.tolist()
 
     loop_support = np.full(n_loops, _BOTH, dtype=np.int8)
     loop_leg = np.zeros(n_loops, dtype=bool)
@@ -404,12 +410,12 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
     walk_end_s = -math.inf
     reference = -1  # loop index of the last evaluated locomotion-loop start
     for loop in range(n_loops):
-        if loop_time_s[loop] < walk_end_s:
+        if loop_times_s[loop] < walk_end_s:
             loop_support[loop], loop_leg[loop] = _BOTH, False
             candidate, count = _NO_CANDIDATE, 0
             continue
-        d = loop_diff_m[loop]
-        if np.isfinite(d):
+        d = loop_diffs_m[loop]
+        if math.isfinite(d):
             if support == _BOTH:
                 # Left foot higher -> stand on the right foot, and vice versa.
                 asked = _RIGHT if d >= modes.h0_m else _LEFT if d <= -modes.h0_m else _BOTH
@@ -452,16 +458,17 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
             leg = False
         elif support != _BOTH:
             leg = True
-        elif np.isfinite(d):
-            # An unknown displacement (foot never seen before) forbids nothing.
-            moved_too_far = bool(np.nan_to_num(loop_feet_moved_m[loop]).max() > modes.d0_prime_m)
-            leg = bool(abs(d) > modes.h0_prime_m) and not moved_too_far
+        elif math.isfinite(d):
+            leg = abs(d) > modes.h0_prime_m and not loop_moved_too_far[loop]
         loop_support[loop], loop_leg[loop] = support, leg
 
-    walk_commands = pd.DataFrame(commands, columns=list(WALK_COMMAND_COLUMNS)).astype(
-        {"frame": np.int64, "n_steps": np.int64})
+    # Built from typed columns (a DataFrame of rows, then astype, costs some 3 ms).
+    walk_commands = pd.DataFrame({
+        name: np.array([command[k] for command in commands],
+                       dtype=np.int64 if name in ("frame", "n_steps") else np.float64)
+        for k, name in enumerate(WALK_COMMAND_COLUMNS)})
     steps = (pd.concat(step_tables, ignore_index=True)[list(STEP_COLUMNS)] if step_tables
-             else pd.DataFrame({c: pd.Series(dtype=np.int64 if c == "walk" else np.float64)
+             else pd.DataFrame({c: np.zeros(0, dtype=np.int64 if c == "walk" else np.float64)
                                 for c in STEP_COLUMNS}))
 
     walking = np.zeros(n, dtype=bool)

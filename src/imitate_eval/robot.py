@@ -721,14 +721,17 @@ class Robot:
         q_full = q_batch[:, self._q_src]
         if self._mimic_affine:
             q_full = q_full * self._q_mul + self._q_off
+        # Views of the frames' placements in Pinocchio's memory (eigenpy shares it), updated in
+        # place by each pass: one call for every frame costs less than a call and a returned
+        # copy per frame read (the same products, the same numbers).
+        views = [(data.oMf[fid].rotation, data.oMf[fid].translation) for fid in ids]
         for n, qf in enumerate(q_full):
-            pin.forwardKinematics(model, data, qf)
-            for k, fid in enumerate(ids):
-                placement = pin.updateFramePlacement(model, data, fid)
+            pin.framesForwardKinematics(model, data, qf)
+            for k, (rotation, translation) in enumerate(views):
                 if rotations:
-                    out[n, k] = placement.rotation
+                    out[n, k] = rotation
                 if not rotations or both:
-                    origins[n, k] = placement.translation
+                    origins[n, k] = translation
         return (out, origins) if both else out
 
     def keypoints_batch(self, q_batch: np.ndarray) -> np.ndarray:
