@@ -1021,28 +1021,49 @@ def prepare(robot: Robot, mapping: MappingResult, plan: ModePlan, config: Balanc
         return None
     plan_arrays = _plan_arrays(plan, n)
     warm_up()    # compiled before the loop: no step's time includes a compilation
+    standing = _standing_start(robot, config)
+    targets = _target_table(robot, mapping, standing.initial_rad, n)
+    ticks, tick_times, frame_tick = _ticks(times, targets, plan_arrays, frame_numbers,
+                                           config.dt_s)
+    context = dataclasses.replace(standing.context, walk_rows=_walk_rows(plan.steps))
+    return Prepared(context, standing.loop, ticks, tick_times, times, frame_tick,
+                    standing.start_ground.copy())
+
+
+class _StandingStart(NamedTuple):
+    """The start of every simulation of one robot with one ``[balance]`` section: the
+    initial posture (clipped), the loop's context without a walk plan, the first state and
+    its ground pose."""
+
+    initial_rad: np.ndarray
+    context: LoopContext
+    loop: LoopState
+    start_ground: np.ndarray
+
+
+@functools.lru_cache(maxsize=8)
+def _standing_start(robot: Robot, config: BalanceConfig) -> _StandingStart:
+    """The robot standing on both feet, exactly on the ground, in double support; made once per
+    robot and configuration (a batch simulates thousands of sessions from the same start, and
+    making it costs some 4 ms). Nothing of it is written later: the loop makes new states and
+    arrays at every tick, and the evaluator's and projector's buffers are scratch space."""
     lower = np.asarray(robot.lower_rad, dtype=float)
     upper = np.asarray(robot.upper_rad, dtype=float)
     initial = np.clip(np.asarray(robot.initial_joint_angles(), dtype=float), lower, upper)
-    targets = _target_table(robot, mapping, initial, n)
-    ticks, tick_times, frame_tick = _ticks(times, targets, plan_arrays, frame_numbers,
-                                           config.dt_s)
-
-    # The robot standing on both feet, exactly on the ground.
     evaluator = KinematicsEvaluator(robot)
     projector = ContactProjector(robot, evaluator, config.base_weight)
     q = _standing_configuration(robot, evaluator, initial)
     standing = evaluator.at(q)
     contacts = ContactSet.of(robot, config.support_polygon,
                              {side: _flat(standing.sole_pose(side)) for side in SIDES})
-    context = _loop_context(robot, config, plan, evaluator, projector, contacts)
+    context = _loop_context(robot, config, None, evaluator, projector, contacts)
     start = projector.project(q, contacts)
     base_rotation, base_position = _base_pose(start.q)
     start_ground = np.array([base_position[0], base_position[1], _yaw(base_rotation)])
     loop = LoopState(DOUBLE, start.q, start.kinematics, contacts, context.constraints(contacts),
                      initial.copy(), initial.copy(), WalkProgress(),
                      tuple(start_ground.tolist()), None, False, 0)
-    return Prepared(context, loop, ticks, tick_times, times, frame_tick, start_ground)
+    return _StandingStart(initial, context, loop, start_ground)
 
 
 def run(prepared: Prepared) -> SimulationResult:
@@ -1065,7 +1086,7 @@ def run(prepared: Prepared) -> SimulationResult:
                            prepared.frame_tick, prepared.start_ground, n_ticks, elapsed)
 
 
-def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan,
+def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan | None,
                   evaluator: KinematicsEvaluator, projector: ContactProjector,
                   anchors: ContactSet) -> LoopContext:
     names = tuple(robot.joint_names)
@@ -1083,7 +1104,7 @@ def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan,
         robot=robot, cfg=cfg, evaluator=evaluator, projector=projector,
         joint_limits=JointLimits.of(robot, cfg.dt_s),
         leg_mask=legs, arm_mask=arms, chain=np.flatnonzero(chain), home_offset=home_offset,
-        walk_rows=_walk_rows(plan.steps))
+        walk_rows=_walk_rows(None if plan is None else plan.steps))
 
 
 def _ticks(times: np.ndarray, targets: np.ndarray, plan_arrays, frame_numbers: np.ndarray,
