@@ -61,7 +61,12 @@ def map_targets(session: Session, robot: Robot, config: Config,
 
 @dataclass(frozen=True)
 class RunResult:
-    """Everything one ``map`` run computed, in memory."""
+    """Everything one ``map`` run computed, in memory.
+
+    ``frames`` is the frames table; given as None (what :func:`run_pipeline` does) it is built
+    from ``columns`` when first read: a batch row needs only the columns, and a DataFrame of
+    some 170 columns costs about 5 ms of a 3-s session's budget.
+    """
 
     session: Session
     robot: Robot
@@ -71,13 +76,20 @@ class RunResult:
     plan: ModePlan
     simulation: SimulationResult
     similarity: SimilarityResult
-    frames: pd.DataFrame
+    _frames: pd.DataFrame | None
     summary: dict[str, Any]
     floor: Floor | None = None
     levelled: Session | None = None   # the session in the floor's levelled frame
     #: ``frames``' columns as numpy arrays, in its order (what the figures are computed from:
     #: pandas spends some 50 us on every column it hands out, a dict a few nanoseconds).
     columns: Mapping[str, np.ndarray] | None = None
+
+    @property
+    def frames(self) -> pd.DataFrame:
+        """The frames table (``frames.parquet``), built from ``columns`` on first use."""
+        if self._frames is None:
+            object.__setattr__(self, "_frames", pd.DataFrame(self.columns))
+        return self._frames
 
 
 def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *,
@@ -102,14 +114,14 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
     similarity = evaluate_similarity(robot, simulation.q, levelled.points_m,
                                      AngleRules.from_config(config.mapping))
     # The frames table's columns as arrays first; every figure is taken from them, and the
-    # DataFrame is built once, at the end.
+    # DataFrame only when asked for (RunResult.frames): a batch row does without.
     columns = frame_columns(session, mapping, plan, simulation, similarity)
     columns["evaluated"] = evaluated_frames(columns, config.evaluation)
     columns.update(robot_dynamics_columns(columns, robot, config, simulation.q))
     summary = summarize(session, robot, config, variant, mapping, simulation, columns)
     summary["floor"] = floor.describe()
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
-                     pd.DataFrame(columns), summary, floor, levelled, columns)
+                     None, summary, floor, levelled, columns)
 
 
 def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
