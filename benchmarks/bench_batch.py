@@ -232,7 +232,8 @@ def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
             stamps.append(time.process_time())
             columns = pipeline.frame_columns(session, mapping, plan, sim, similarity)
             columns["evaluated"] = pipeline.evaluated_frames(columns, config.evaluation)
-            columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q))
+            columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q,
+                                                           similarity.sole_poses))
             frames = pd.DataFrame(columns)
             stamps.append(time.process_time())
             summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, columns)

@@ -126,6 +126,31 @@ def test_replayed_polygons_are_the_simulations(tmp_path):
         assert frames.loc[frames["mode"] == "walking", "zmp_x_m"].isna().all()
 
 
+def test_the_similaritys_sole_poses_rebuild_the_same_geometry():
+    """run_pipeline hands the soles' poses of the similarity evaluation to the replay; its own
+    forward kinematics gives the same corners, heights, polygons and ZMP margins to the bit."""
+    from imitate_eval.pipeline import run_pipeline
+    from imitate_eval.replay import replay
+    from imitate_eval.robot import load_robot
+    from imitate_eval.synth import synthesize
+
+    robot = load_robot("nao")
+    for program in ("walk", "experiment1"):
+        session = synthesize(program, "slim", seed=3, noise=True, duration_scale=0.4).session
+        result = run_pipeline(session, robot)
+        q, columns = result.simulation.q, result.columns
+        own = replay(columns, robot, "fsr", q, keypoints=False)
+        given_poses = replay(columns, robot, "fsr", q, keypoints=False,
+                             sole_poses=result.similarity.sole_poses)
+        assert own.sole_corners_m.tobytes() == given_poses.sole_corners_m.tobytes()
+        assert own.sole_height_m.tobytes() == given_poses.sole_height_m.tobytes()
+        for a, b in zip(own.polygons, given_poses.polygons, strict=True):
+            for name in ("vertices_m", "normals", "offsets_m"):
+                assert getattr(a, name).tobytes() == getattr(b, name).tobytes()
+        again = zmp.run_zmp_columns(columns, robot, "fsr", q)    # without the given poses
+        assert again["zmp_margin_m"].tobytes() == columns["zmp_margin_m"].tobytes()
+
+
 def test_a_run_without_base_pose_is_a_clear_error():
     from imitate_eval.errors import RunDirectoryError
     from imitate_eval.replay import configurations

@@ -117,7 +117,8 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
     # DataFrame only when asked for (RunResult.frames): a batch row does without.
     columns = frame_columns(session, mapping, plan, simulation, similarity)
     columns["evaluated"] = evaluated_frames(columns, config.evaluation)
-    columns.update(robot_dynamics_columns(columns, robot, config, simulation.q))
+    columns.update(robot_dynamics_columns(columns, robot, config, simulation.q,
+                                          sole_poses=similarity.sole_poses))
     summary = summarize(session, robot, config, variant, mapping, simulation, columns)
     summary["floor"] = floor.describe()
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
@@ -197,13 +198,15 @@ def with_robot_dynamics(frames: pd.DataFrame, robot, config: Config,
 
 
 def robot_dynamics_columns(frames: FrameColumns, robot, config: Config,
-                           q_batch: np.ndarray) -> dict[str, np.ndarray]:
-    """The columns :func:`with_robot_dynamics` appends, of a frames table or its columns."""
+                           q_batch: np.ndarray, sole_poses=None) -> dict[str, np.ndarray]:
+    """The columns :func:`with_robot_dynamics` appends, of a frames table or its columns
+    (``sole_poses``: the soles' poses at ``q_batch`` when at hand, ``SimilarityResult``'s)."""
     from .replay import base_pose_columns
     from .zmp import run_zmp_columns
 
     return {**base_pose_columns(q_batch),
-            **run_zmp_columns(frames, robot, config.balance.support_polygon, q_batch)}
+            **run_zmp_columns(frames, robot, config.balance.support_polygon, q_batch,
+                              sole_poses)}
 
 
 def walk_command_columns(frame: np.ndarray, commands: pd.DataFrame) -> dict[str, np.ndarray]:

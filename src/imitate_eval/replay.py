@@ -183,7 +183,8 @@ def support_polygons(sole_corners_m: np.ndarray, support) -> tuple:
 
 
 def replay(frames: pd.DataFrame, robot, kind: str = "fsr",
-           q_batch: np.ndarray | None = None, keypoints: bool = True) -> RobotReplay:
+           q_batch: np.ndarray | None = None, keypoints: bool = True,
+           sole_poses: tuple[np.ndarray, np.ndarray] | None = None) -> RobotReplay:
     """Forward kinematics, feet and support polygons of every frame of a run.
 
     Args:
@@ -193,9 +194,16 @@ def replay(frames: pd.DataFrame, robot, kind: str = "fsr",
         q_batch: the configurations, when already at hand (default: from ``frames``).
         keypoints: False leaves ``keypoints_m`` empty ``(n, 0, 3)`` (the polygons alone cost
             half as much).
+        sole_poses: the soles' world rotations ``(n, 2, 3, 3)`` and origins ``(n, 2, 3)`` at
+            ``q_batch``, when already at hand (``SimilarityResult.sole_poses``: the same
+            forward kinematics, the same numbers).
     """
     q = configurations(frames, robot) if q_batch is None else np.asarray(q_batch, dtype=float)
-    yaw, origins = _sole_poses(robot, q)
+    if sole_poses is None:
+        yaw, origins = _sole_poses(robot, q)
+    else:
+        rotations, origins = sole_poses
+        yaw = np.arctan2(rotations[:, :, 1, 0], rotations[:, :, 0, 0])
     corners = sole_rectangles(robot, kind, yaw, origins)
     return RobotReplay(keypoints_m=robot.keypoints_batch(q) if keypoints
                        else np.empty((len(q), 0, 3)),

@@ -45,7 +45,7 @@ Missing data.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -432,6 +432,9 @@ class SimilarityResult:
         wbf_links, llf_links: ``(n, 10)`` coefficients r_w (eq. 43) and r_L (eq. 45), columns
             in ``links`` order; NaN where that link is missing in that frame.
         links: the link names (:data:`LINKS`).
+        sole_poses: the robot's sole frames in the world at each frame, as the evaluation
+            computed them: rotations ``(n, 2, 3, 3)`` and origins ``(n, 2, 3)``, left then
+            right (the support polygons of the ZMP columns are built from them), or None.
     """
 
     wbf: np.ndarray
@@ -439,6 +442,8 @@ class SimilarityResult:
     wbf_links: np.ndarray
     llf_links: np.ndarray
     links: tuple[str, ...] = LINKS
+    sole_poses: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False,
+                                                             compare=False)
 
     @property
     def n_frames(self) -> int:
@@ -483,4 +488,5 @@ def evaluate_similarity(robot, q_batch: np.ndarray, points_m: np.ndarray,
                                {k: _in_frame(R_robot, v) for k, v in robot_world.items()})
     llf_index, llf_links = llf(human_local_vectors(points_m, R_human, rules),
                                _local(robot_world, {**rotations, "base": R_robot}))
-    return SimilarityResult(wbf_index, llf_index, wbf_links, llf_links, LINKS)
+    return SimilarityResult(wbf_index, llf_index, wbf_links, llf_links, LINKS,
+                            (sole_rotations, sole_origins))

@@ -146,14 +146,18 @@ def zmp_columns(time_s: np.ndarray, mode: Sequence[Any], com_m: np.ndarray,
 
 
 def run_zmp_columns(frames: pd.DataFrame, robot, kind: str,
-                    q_batch: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                    q_batch: np.ndarray | None = None,
+                    sole_poses: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> dict[str, np.ndarray]:
     """:func:`zmp_columns` of a frames table (``time_s``, ``mode``, ``support``, ``com_*_m``,
     the robot's configuration; or a mapping of those columns, with ``q_batch``), the support
     polygons rebuilt by :func:`imitate_eval.replay.replay` with the run's polygon ``kind``;
-    ``q_batch`` (n, nq) when already at hand."""
+    ``q_batch`` (n, nq) and the soles' poses at it (``sole_poses``, see ``replay``) when
+    already at hand."""
     from .replay import replay
 
-    polygons = replay(frames, robot, kind, q_batch, keypoints=False).polygons
+    polygons = replay(frames, robot, kind, q_batch, keypoints=False,
+                      sole_poses=sole_poses).polygons
     com = np.column_stack([np.asarray(frames[f"com_{axis}_m"], dtype=float) for axis in "xyz"])
     return zmp_columns(np.asarray(frames["time_s"], dtype=float), frames["mode"], com, polygons)
 
