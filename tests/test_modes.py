@@ -601,6 +601,24 @@ def test_nothing_switches_or_starts_while_walking():
     assert (plan.requested_support == "both").all()
 
 
+def test_the_steps_table_is_plan_gait_of_each_walk_at_its_start():
+    # Two walks (as above): plan.steps is plan_gait's table of each walk command, its times
+    # moved to the walk's start, one after the other, with the walk's row number; the same
+    # values and dtypes as building it from those tables with pandas.
+    frames = [pose(STAND, 0, 0.0 if f < 13 else 0.30 if f < 25 else 0.60) for f in range(140)]
+    gait_config = config(step_duration_s=0.41)
+    plan = plan_modes(session_of(frames), gait_config)
+    tables = []
+    for k, command in enumerate(plan.walk_commands.itertuples()):
+        steps = plan_gait(command.dx_m, command.dy_m, command.dyaw_rad, gait_config.gait)
+        assert len(steps) == command.n_steps
+        tables.append(steps.assign(walk=k, start_time_s=steps["start_time_s"] + command.time_s,
+                                   end_time_s=steps["end_time_s"] + command.time_s))
+    expected = pd.concat(tables, ignore_index=True)[list(STEP_COLUMNS)]
+    assert len(tables) == 2
+    pd.testing.assert_frame_equal(plan.steps, expected, check_exact=True)
+
+
 def test_single_support_on_one_foot_to_the_other_goes_through_double():
     # Left foot up (frames 5..19), then the right foot up instead (20..39): the lifted foot is
     # now below the other, so three loops later (22) both feet, three more (25) the left foot.

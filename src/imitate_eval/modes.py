@@ -245,6 +245,14 @@ def plan_gait(dx_m: float, dy_m: float, dyaw_rad: float, gait: GaitConfig) -> pd
         own frame the start frame, so the steps add up to the command exactly (up to float
         round-off; a remainder below 1e-9 of a limit is dropped). Empty for a zero command.
     """
+    steps = _gait_steps(dx_m, dy_m, dyaw_rad, gait)
+    return pd.DataFrame({name: steps[:, k] for k, name in enumerate(STEP_COLUMNS[1:])})
+
+
+def _gait_steps(dx_m: float, dy_m: float, dyaw_rad: float, gait: GaitConfig) -> np.ndarray:
+    """:func:`plan_gait`'s table as an ``(n, 5)`` array of its columns (``STEP_COLUMNS[1:]``):
+    the planning loop keeps arrays and builds its one table at the end (a DataFrame costs
+    some 0.3 ms, and a 3-s take plans one or two walks)."""
     command = np.array([dx_m, dy_m, dyaw_rad], dtype=np.float64)
     if not np.isfinite(command).all():
         raise ValueError(f"walk command must be finite, got dx={dx_m}, dy={dy_m}, "
@@ -259,10 +267,7 @@ def plan_gait(dx_m: float, dy_m: float, dyaw_rad: float, gait: GaitConfig) -> pd
     if n_turn:
         step_motion[n_translate:, 2] = dyaw_rad / n_turn
     start_s = np.arange(n) * gait.step_duration_s
-    return pd.DataFrame({
-        "start_time_s": start_s, "end_time_s": start_s + gait.step_duration_s,
-        "dx_m": step_motion[:, 0], "dy_m": step_motion[:, 1], "dyaw_rad": step_motion[:, 2],
-    })
+    return np.column_stack([start_s, start_s + gait.step_duration_s, step_motion])
 
 
 # --------------------------------------------------------------------------- planning
@@ -328,12 +333,13 @@ def _walk_command(reference_m: np.ndarray, current_m: np.ndarray, config: Config
 
 
 def _walk_plan(reference_m: np.ndarray, current_m: np.ndarray, config: Config
-               ) -> tuple[tuple[float, float, float], pd.DataFrame] | None:
-    """The walk command and its steps (times from the walk's start), or None if no walk."""
+               ) -> tuple[tuple[float, float, float], np.ndarray] | None:
+    """The walk command and its steps (times from the walk's start; :func:`_gait_steps`), or
+    None if no walk."""
     command = _walk_command(reference_m, current_m, config)
     if command is None:
         return None
-    steps = plan_gait(*command, config.gait)
+    steps = _gait_steps(*command, config.gait)
     return (command, steps) if len(steps) else None
 
 
@@ -402,7 +408,7 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
     loop_support = np.full(n_loops, _BOTH, dtype=np.int8)
     loop_leg = np.zeros(n_loops, dtype=bool)
     commands: list[tuple] = []
-    step_tables: list[pd.DataFrame] = []
+    step_tables: list[np.ndarray] = []    # (n_steps, 6): walk, then _gait_steps' columns
 
     support, leg = _BOTH, False
     # The support the current run of consecutive loops asks for, and the run's length.
@@ -447,9 +453,10 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
                 duration_s = len(walk_steps) * config.gait.step_duration_s
                 commands.append((int(session.frame[loop_rows[loop]]), start_s, *command,
                                  len(walk_steps), duration_s))
-                step_tables.append(walk_steps.assign(
-                    walk=len(commands) - 1, start_time_s=walk_steps["start_time_s"] + start_s,
-                    end_time_s=walk_steps["end_time_s"] + start_s))
+                walk_steps = np.column_stack([np.full(len(walk_steps), len(commands) - 1.0),
+                                              walk_steps])
+                walk_steps[:, 1:3] += start_s
+                step_tables.append(walk_steps)
                 walk_end_s = start_s + duration_s
                 candidate, count = _NO_CANDIDATE, 0
                 started = True
@@ -467,9 +474,9 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
         name: np.array([command[k] for command in commands],
                        dtype=np.int64 if name in ("frame", "n_steps") else np.float64)
         for k, name in enumerate(WALK_COMMAND_COLUMNS)})
-    steps = (pd.concat(step_tables, ignore_index=True)[list(STEP_COLUMNS)] if step_tables
-             else pd.DataFrame({c: np.zeros(0, dtype=np.int64 if c == "walk" else np.float64)
-                                for c in STEP_COLUMNS}))
+    step_rows = np.concatenate(step_tables) if step_tables else np.zeros((0, len(STEP_COLUMNS)))
+    steps = pd.DataFrame({c: step_rows[:, k].astype(np.int64) if c == "walk" else step_rows[:, k]
+                          for k, c in enumerate(STEP_COLUMNS)})
 
     walking = np.zeros(n, dtype=bool)
     for start_s, duration_s in zip(walk_commands["time_s"], walk_commands["duration_s"],
