@@ -619,6 +619,24 @@ def test_the_steps_table_is_plan_gait_of_each_walk_at_its_start():
     pd.testing.assert_frame_equal(plan.steps, expected, check_exact=True)
 
 
+@pytest.mark.parametrize("n", [0, 1, 5])
+def test_typed_table_is_pandas_own_table(n):
+    from imitate_eval.modes import typed_table
+
+    rng = np.random.default_rng(n)
+    columns = {"frame": np.arange(n, dtype=np.int64), "time_s": rng.normal(size=n),
+               "flag": rng.normal(size=n) > 0, "n_steps": np.arange(n, dtype=np.int64) * 3,
+               "dx_m": rng.normal(size=n)}
+    table = typed_table(columns)
+    pd.testing.assert_frame_equal(table, pd.DataFrame(columns), check_exact=True)
+    assert table.columns.dtype == pd.DataFrame(columns).columns.dtype
+    # Its own copy of the data and of the column names: changing one table changes no other.
+    table.iloc[:, 1] = 7.0
+    table.columns.name = "renamed"
+    assert typed_table(columns).columns.name is None
+    assert (columns["time_s"] != 7.0).all() or n == 0
+
+
 def test_single_support_on_one_foot_to_the_other_goes_through_double():
     # Left foot up (frames 5..19), then the right foot up instead (20..39): the lifted foot is
     # now below the other, so three loops later (22) both feet, three more (25) the left foot.

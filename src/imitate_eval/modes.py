@@ -40,6 +40,7 @@ evidence and changes nothing (counters and filters hold). Every frame keeps its 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -273,6 +274,26 @@ def _gait_steps(dx_m: float, dy_m: float, dyaw_rad: float, gait: GaitConfig) -> 
 # --------------------------------------------------------------------------- planning
 
 
+@functools.lru_cache(maxsize=16)
+def _column_index(names: tuple[str, ...]) -> pd.Index:
+    return pd.Index(names)
+
+
+def typed_table(columns: dict[str, np.ndarray]) -> pd.DataFrame:
+    """``pd.DataFrame(columns)`` (1-D arrays of one length, each of its final dtype), built
+    without the per-column inference and the new column Index of pandas' constructor: under
+    pandas 3 a table of a few short columns costs ~0.8 ms that way against ~0.2 ms here, and
+    every plan makes two (its walks and their steps). The same table: same values, dtypes,
+    column names and RangeIndex; pandas' constructor where its internals differ."""
+    arrays = list(columns.values())
+    try:
+        return pd.DataFrame._from_arrays(
+            arrays, columns=_column_index(tuple(columns)).copy(),
+            index=pd.RangeIndex(len(arrays[0]) if arrays else 0), verify_integrity=False)
+    except (AttributeError, TypeError):  # pragma: no cover - another pandas
+        return pd.DataFrame(columns)
+
+
 def _usable_points(session: Session, config: Config) -> np.ndarray:
     """``(n, 25, 3)`` points with NaN where the session gives no evidence for a joint."""
     usable = session.tracked
@@ -470,13 +491,14 @@ def plan_modes(session: Session, config: Config) -> ModePlan:
         loop_support[loop], loop_leg[loop] = support, leg
 
     # Built from typed columns (a DataFrame of rows, then astype, costs some 3 ms).
-    walk_commands = pd.DataFrame({
+    walk_commands = typed_table({
         name: np.array([command[k] for command in commands],
                        dtype=np.int64 if name in ("frame", "n_steps") else np.float64)
         for k, name in enumerate(WALK_COMMAND_COLUMNS)})
     step_rows = np.concatenate(step_tables) if step_tables else np.zeros((0, len(STEP_COLUMNS)))
-    steps = pd.DataFrame({c: step_rows[:, k].astype(np.int64) if c == "walk" else step_rows[:, k]
-                          for k, c in enumerate(STEP_COLUMNS)})
+    steps = typed_table({c: step_rows[:, k].astype(np.int64) if c == "walk"
+                         else np.ascontiguousarray(step_rows[:, k])
+                         for k, c in enumerate(STEP_COLUMNS)})
 
     walking = np.zeros(n, dtype=bool)
     for start_s, duration_s in zip(walk_commands["time_s"], walk_commands["duration_s"],
