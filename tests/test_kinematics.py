@@ -86,3 +86,33 @@ def test_a_snapshot_keeps_its_numbers_when_the_robot_moves_on(nao):
         nao.update(other)
     for a, b in zip(snapshot, kept, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_the_placement_table_is_pinocchios_placements_and_the_batches_unchanged():
+    # The view of data.oMf reads every frame's placement where Pinocchio wrote it; the batch
+    # methods read through it give, bit for bit, what copying each frame's own views gives.
+    from imitate_eval.kinematics import placement_table
+
+    fast, plain = load_robot("nao"), load_robot("nao")
+    plain._batch_placements = None            # the frame-by-frame copies
+    model, data = fast.model, fast.model.createData()
+    table = placement_table(model, data)
+    assert table is not None and table.shape == (model.nframes, 12)
+    assert not table.flags.writeable
+    rng = np.random.default_rng(7)
+    q_batch = np.array([_random_configuration(fast, rng) for _ in range(6)])
+    for q in q_batch:
+        pinocchio.framesForwardKinematics(model, data, fast.full_configuration(q))
+        for i in range(model.nframes):
+            placement = data.oMf[i]
+            assert table[i, :9].reshape(3, 3, order="F").tobytes() == \
+                np.ascontiguousarray(placement.rotation).tobytes()
+            assert table[i, 9:].tobytes() == np.asarray(placement.translation).tobytes()
+    assert fast.keypoints_batch(q_batch).tobytes() == plain.keypoints_batch(q_batch).tobytes()
+    for a, b in zip(fast.link_rotations_and_sole_poses_batch(q_batch),
+                    plain.link_rotations_and_sole_poses_batch(q_batch), strict=True):
+        if isinstance(a, dict):
+            assert a.keys() == b.keys()
+            assert all(a[k].tobytes() == b[k].tobytes() for k in a)
+        else:
+            assert a.tobytes() == b.tobytes()

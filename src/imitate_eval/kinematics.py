@@ -16,6 +16,7 @@ the joint Jacobians into the soles' frame Jacobians on the robot's independent c
 
 from __future__ import annotations
 
+import ctypes
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -158,4 +159,44 @@ class KinematicsEvaluator:
         return Kinematics(q, placements, self._com.copy(), jacobians)
 
 
-__all__ = ["Kinematics", "KinematicsEvaluator"]
+#: Bytes of one frame placement in Pinocchio's ``data.oMf`` (an SE3: the rotation's 9 doubles
+#: column by column, then the translation's 3), as :func:`placement_table` checks.
+_SE3_BYTES = 96
+
+
+def _address(array: np.ndarray) -> int:
+    return array.__array_interface__["data"][0]
+
+
+def placement_table(model, data) -> np.ndarray | None:
+    """A read-only ``(model.nframes, 12)`` view of every frame placement of ``data.oMf``: row i
+    is frame i's rotation, column by column (``row[:9].reshape(3, 3, order="F")``), then its
+    translation; updated in place by each forward pass, like the views of one placement.
+
+    Copying a few frames' placements one by one (``data.oMf[i].rotation``) costs ~1.5 us each,
+    more than the forward pass itself when a batch reads a dozen frames per configuration; one
+    indexed copy of these rows costs ~2 us in all. The view assumes the layout of Pinocchio's
+    placements in memory (one contiguous vector of SE3, column-major); every frame's own
+    rotation and translation views are checked to sit exactly where it puts them, and None is
+    returned where they do not (the caller then copies frame by frame). ``data`` must outlive
+    the view (which does not own the memory).
+    """
+    n = int(model.nframes)
+    if n == 0:
+        return None
+    base = _address(data.oMf[0].rotation)
+    for i in range(n):
+        placement = data.oMf[i]
+        rotation, translation = placement.rotation, placement.translation
+        if (rotation.dtype != np.float64 or rotation.strides != (8, 24)
+                or translation.dtype != np.float64 or translation.strides != (8,)
+                or _address(rotation) != base + _SE3_BYTES * i
+                or _address(translation) != base + _SE3_BYTES * i + 72):
+            return None
+    memory = (ctypes.c_double * (12 * n)).from_address(base)
+    table = np.frombuffer(memory, dtype=np.float64).reshape(n, 12)
+    table.flags.writeable = False
+    return table
+
+
+__all__ = ["Kinematics", "KinematicsEvaluator", "placement_table"]

@@ -35,6 +35,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import RobotModelError
+from .kinematics import placement_table
 from .mapping import CANONICAL_JOINTS
 from .qp_kernels import integrate_configuration
 
@@ -320,6 +321,7 @@ class Robot:
         self.model = model
         self._data = model.createData()
         self._batch_data = model.createData()
+        self._batch_placements = placement_table(model, self._batch_data)
         self._frame_ids: dict[str, int] = {}
         self._jacobian_rows: dict[int, np.ndarray] = {}
         self._frame_id_tuples: dict[tuple[str, ...], tuple[int, ...]] = {}
@@ -721,6 +723,21 @@ class Robot:
         q_full = q_batch[:, self._q_src]
         if self._mimic_affine:
             q_full = q_full * self._q_mul + self._q_off
+        table = self._batch_placements
+        if table is not None:
+            # The frames' rows of Pinocchio's placements, one indexed copy per pass (the same
+            # numbers as the views below), split into rotations and translations after.
+            rows = np.asarray(ids, dtype=np.intp)
+            placements = np.empty((len(q_batch), len(ids), 12))
+            for n, qf in enumerate(q_full):
+                pin.framesForwardKinematics(model, data, qf)
+                np.take(table, rows, axis=0, out=placements[n])
+            frame_rotations = placements[..., :9].reshape(len(q_batch), len(ids), 3, 3)
+            if rotations:
+                out[...] = frame_rotations.transpose(0, 1, 3, 2)   # stored column by column
+            if not rotations or both:
+                origins[...] = placements[..., 9:]
+            return (out, origins) if both else out
         # Views of the frames' placements in Pinocchio's memory (eigenpy shares it), updated in
         # place by each pass: one call for every frame costs less than a call and a returned
         # copy per frame read (the same products, the same numbers).
