@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import csv
 import gzip
-import io
 import json
 import math
 import re
@@ -613,8 +612,7 @@ def _read_plain_ntu_skeleton(path: Path, body: int | None) -> Session | None:
         data = path.read_bytes()
     except OSError:
         return None
-    if data.translate(None, _NTU_PLAIN_BYTES) or b"  " in data or b" \n" in data \
-            or b"\n " in data or data.startswith(b" "):
+    if data.translate(None, _NTU_PLAIN_BYTES) or not _single_spaces(data):
         return None
     lines = data.decode("ascii").split("\n")
     while lines and not lines[-1]:
@@ -647,13 +645,8 @@ def _read_plain_ntu_skeleton(path: Path, body: int | None) -> Session | None:
     joint_text = "\n".join(joint_lines).encode("ascii")
     if row != n_lines or not block_frame or not _plain_numbers(joint_text):
         return None
-    try:
-        # pandas' compiled reader, as below, on the joint lines alone: every line must have
-        # the same number of values, each a number.
-        values = pd.read_csv(io.BytesIO(joint_text), sep=" ",
-                             header=None, dtype=np.float64, na_filter=False,
-                             engine="c").to_numpy()
-    except (ValueError, pd.errors.ParserError):
+    values = _joint_values(joint_text)
+    if values is None:
         return None
     if values.shape != (len(joint_lines), _NTU_JOINT_FIELDS) or (
             (values == 0.0) & np.signbit(values)).any():
@@ -681,6 +674,43 @@ def _read_plain_ntu_skeleton(path: Path, body: int | None) -> Session | None:
     check_session_values(session, lambda i: f"frame {i}", np.arange(n_frames),
                          ImportFormatError, time_column=None)
     return session
+
+
+def _single_spaces(data: bytes) -> bool:
+    """Whether ``data`` neither starts with a space nor has a space next to another space or
+    a newline (as four substring searches, in one pass: those cost ~1 ms on a 3-s take)."""
+    codes = np.frombuffer(data, dtype=np.uint8)
+    if not codes.size:
+        return True
+    space, newline = codes == 32, codes == 10
+    return not (space[0] or (space[1:] & (space[:-1] | newline[:-1])).any()
+                or (space[:-1] & newline[1:]).any())
+
+
+def _joint_values(joint_text: bytes) -> np.ndarray | None:
+    """``(n_lines, 12)`` the numbers of the joint lines (values between single spaces), or None
+    unless every line has exactly 12 values and each is a number. Arrow's compiled CSV reader,
+    single-threaded (half the cost of pandas' here); its doubles are correctly rounded, as
+    pandas' are for the plain values allowed here (:data:`_NTU_PLAIN_VALUE_CHARS`)."""
+    import pyarrow as pa
+    import pyarrow.csv as pa_csv
+
+    names = [str(k) for k in range(_NTU_JOINT_FIELDS)]
+    try:
+        table = pa_csv.read_csv(
+            pa.py_buffer(joint_text),
+            read_options=pa_csv.ReadOptions(use_threads=False, column_names=names,
+                                            block_size=max(len(joint_text), 1 << 20)),
+            parse_options=pa_csv.ParseOptions(delimiter=" ", quote_char=False,
+                                              ignore_empty_lines=False),
+            convert_options=pa_csv.ConvertOptions(
+                column_types=dict.fromkeys(names, pa.float64()), null_values=[],
+                strings_can_be_null=False, quoted_strings_can_be_null=False))
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
+        return None
+    if any(column.null_count for column in table.columns):
+        return None
+    return np.column_stack([column.to_numpy() for column in table.columns])
 
 
 def _plain_numbers(data: bytes) -> bool:
