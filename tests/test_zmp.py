@@ -175,3 +175,20 @@ def test_the_fast_hull_is_the_balancers(seed, n):
     polygon = convex_polygon(points)
     for name in ("vertices_m", "normals", "offsets_m"):
         np.testing.assert_allclose(getattr(polygon, name), getattr(expected, name), atol=1e-12)
+
+
+def test_rounding_all_points_at_once_is_pythons_round():
+    # round_points against Python's round(x, 12) to the bit: random coordinates, values at and
+    # next to the halves of the last decimal (ties), tiny and signed zeros, large, infinite.
+    from imitate_eval.replay import round_points
+
+    rng = np.random.default_rng(11)
+    halves = (np.arange(-3000, 3000) + 0.5) / 1e12
+    values = np.concatenate([
+        rng.normal(scale=0.2, size=50_000), rng.normal(scale=8.0, size=5_000), halves,
+        np.nextafter(halves, np.inf), np.nextafter(halves, -np.inf),
+        np.arange(-3000, 3000) / 1e12, [0.0, -0.0, 1e-13, -1e-13, 5e-13, -5e-13, 1e5, 9e3,
+                                        123.456789012345, np.inf, -np.inf]])
+    expected = np.array([round(v, 12) for v in values.tolist()])
+    assert round_points(values).tobytes() == expected.tobytes()
+    assert round_points(values.reshape(-1, 1)).shape == (len(values), 1)

@@ -132,13 +132,43 @@ def _cross(o: tuple, a: tuple, b: tuple) -> float:
     return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
 
+#: Decimals the hull's points are rounded to (exactly as Python's ``round(x, 12)``).
+_HULL_DECIMALS = 12
+_HULL_SCALE = 10.0 ** _HULL_DECIMALS
+
+
+def round_points(values: np.ndarray) -> np.ndarray:
+    """``round(x, 12)`` of every value, exactly as Python's round (the nearest double to the
+    value rounded half-even to 12 decimals), for a whole array at once.
+
+    Python's round costs ~1 us a value (a decimal conversion each way). Here: ``k = rint(x
+    1e12)``, then ``k / 1e12``, which IEEE division rounds to the nearest double, as Python's
+    round does. ``x 1e12`` itself is rounded, by at most half a unit in its last place (below
+    0.002 for |x| < 10 m), so ``k`` is the right integer unless the product lies within 0.01
+    of a half; those values, and any of |x 1e12| >= 2**52, go through Python's round."""
+    values = np.asarray(values, dtype=float)
+    scaled = values * _HULL_SCALE
+    nearest = np.rint(scaled)
+    out = nearest / _HULL_SCALE
+    with np.errstate(invalid="ignore"):
+        doubtful = (np.abs(np.abs(scaled - nearest) - 0.5) < 0.01) | (np.abs(scaled) >= 2.0**52)
+    if doubtful.any():
+        out[doubtful] = [round(v, _HULL_DECIMALS) for v in values[doubtful].tolist()]
+    return out
+
+
 def convex_polygon(points_xy_m: np.ndarray):
     """:meth:`SupportPolygon.from_points <imitate_eval.balance.SupportPolygon.from_points>`
     (the same monotone chain on the same rounded, sorted points) on Python floats: a run of ten
     minutes has 18,000 frames, and on 4-8 points numpy's per-call cost is most of the work."""
+    return _hull(sorted({(round(x, _HULL_DECIMALS), round(y, _HULL_DECIMALS))
+                         for x, y in np.asarray(points_xy_m).tolist()}))
+
+
+def _hull(pts: list[tuple[float, float]]):
+    """The polygon of :func:`convex_polygon` from its rounded points, distinct and sorted."""
     from .balance import SupportPolygon
 
-    pts = sorted({(round(x, 12), round(y, 12)) for x, y in np.asarray(points_xy_m).tolist()})
     if len(pts) < 3:
         raise ValueError(f"a support polygon needs 3 distinct points, got {len(pts)}")
     lower: list[tuple] = []
@@ -166,18 +196,26 @@ def convex_polygon(points_xy_m: np.ndarray):
 
 def support_polygons(sole_corners_m: np.ndarray, support) -> tuple:
     """Each frame's support polygon: the convex hull of the rectangles of its soles in contact
-    (``support``: ``both``, ``left`` or ``right`` per frame; another value gives None)."""
+    (``support``: ``both``, ``left`` or ``right`` per frame; another value gives None), as
+    :func:`convex_polygon` of those corners (rounded for all frames at once)."""
+    corners = np.asarray(sole_corners_m, dtype=float)
+    support = list(support)
+    if len(corners) != len(support):
+        raise ValueError(f"{len(corners)} frames of sole corners for {len(support)} support "
+                         f"values")
+    rounded = [[[tuple(point) for point in sole] for sole in frame]
+               for frame in round_points(corners).tolist()]
     polygons = []
     cache: dict[tuple, object] = {}
-    for corners, value in zip(sole_corners_m, support, strict=True):
+    for i, value in enumerate(support):
         sides = SUPPORT_SIDES.get(str(value))
         if sides is None:
             polygons.append(None)
             continue
-        points = np.vstack([corners[0 if side == "left" else 1] for side in sides])
-        key = (sides, points.tobytes())
+        soles = [0, 1] if len(sides) == 2 else [0 if sides[0] == "left" else 1]
+        key = (sides, corners[i, soles].tobytes())
         if key not in cache:   # frames standing still on the very same soles
-            cache[key] = convex_polygon(points)
+            cache[key] = _hull(sorted({point for s in soles for point in rounded[i][s]}))
         polygons.append(cache[key])
     return tuple(polygons)
 
