@@ -67,6 +67,46 @@ def test_joint_error_table_by_hand():
     assert table.loc["LHipPitch", "frames_skipped"] == 0
 
 
+def test_table_one_of_all_joints_at_once_is_joint_by_joint():
+    # joint_error_rows takes every joint in one pass; each figure is still the one-column
+    # definition (_abs_error_stats of that joint's errors), to the bit, with missing values,
+    # settling frames and a joint without a target.
+    from imitate_eval.pipeline import angle_error
+
+    rng = np.random.default_rng(5)
+    n = 120
+    frames = {"time_s": np.arange(n) / 30.0,
+              "mode": np.array(rng.choice(["double", "single", "switch"], n), dtype=object),
+              "evaluated": np.arange(n) >= 17}
+    joints = ["LShoulderPitch", "RElbowRoll", "HeadYaw", "LKneePitch"]
+    for k, joint in enumerate(joints):
+        for prefix in ("robot_", "human_", "target_"):
+            if prefix == "target_" and joint == "HeadYaw":
+                continue
+            values = rng.normal(scale=2.0, size=n)
+            values[rng.random(n) < 0.1 * k] = np.nan
+            frames[f"{prefix}{joint}"] = values
+    rows = report.joint_error_rows(frames)
+    judged = frames["evaluated"]
+    letters = report.phase_letters(frames["mode"][judged])
+    assert [r[0] for r in rows] == report.driven_joints(frames)
+    for row in rows:
+        joint = row[0]
+        robot, human = frames[f"robot_{joint}"][judged], frames[f"human_{joint}"][judged]
+        mean, peak, at, count = report._abs_error_stats(angle_error(robot, human))
+        expected = [mean, peak, letters[at], frames["time_s"][judged][at]]
+        if f"target_{joint}" in frames:
+            target = frames[f"target_{joint}"][judged]
+            for a, b in ((human, target), (target, robot)):
+                expected += list(report._abs_error_stats(angle_error(a, b))[:2])
+        else:
+            expected += [math.nan] * 4
+        expected += [count, int(judged.sum()) - count]
+        assert len(row) == len(expected) + 1
+        for got, want in zip(row[1:], expected, strict=True):
+            assert got == want or (got != got and want != want), (joint, got, want)
+
+
 def test_joint_without_any_comparable_frame():
     frames = hand_frames()
     frames["human_LHipPitch"] = np.nan

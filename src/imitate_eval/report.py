@@ -151,22 +151,49 @@ def joint_error_rows(frames: pd.DataFrame) -> list[tuple]:
     judged = evaluated_mask(frames)
     letters = phase_letters(column(frames, "mode", object)[judged])
     time_s = column(frames, "time_s")[judged]
+    joints = driven_joints(frames)
+    # All joints at once, one row each (the same elementwise numbers as joint by joint).
+    robot, human = (_joint_rows(frames, prefix, joints, judged) for prefix in ("robot_", "human_"))
+    totals = _abs_error_stats_rows(angle_error(robot, human))
+    targeted = [k for k, joint in enumerate(joints) if f"target_{joint}" in frames]
+    target = _joint_rows(frames, "target_", [joints[k] for k in targeted], judged)
+    limits = _abs_error_stats_rows(angle_error(human[targeted], target))
+    tracking = _abs_error_stats_rows(angle_error(target, robot[targeted]))
+    splits = [[math.nan] * 4 for _ in joints]
+    for i, k in enumerate(targeted):
+        splits[k] = [*limits[i][:2], *tracking[i][:2]]
     rows = []
-    for joint in driven_joints(frames):
-        robot = column(frames, f"robot_{joint}")[judged]
-        human = column(frames, f"human_{joint}")[judged]
-        mean, peak, row, n = _abs_error_stats(angle_error(robot, human))
-        split = []
-        if f"target_{joint}" in frames:
-            target = column(frames, f"target_{joint}")[judged]
-            for a, b in ((human, target), (target, robot)):
-                split += list(_abs_error_stats(angle_error(a, b))[:2])
-        else:
-            split = [math.nan] * 4
+    for joint, (mean, peak, row, n), split in zip(joints, totals, splits, strict=True):
         rows.append((joint, mean, peak, "" if row is None else letters[row],
                      math.nan if row is None else float(time_s[row]), *split, n,
                      len(time_s) - n))
     return rows
+
+
+def _joint_rows(frames, prefix: str, joints: list[str], judged: np.ndarray) -> np.ndarray:
+    """``(len(joints), n_judged)``: the ``<prefix>J`` columns of the judged frames, a row each."""
+    from .pipeline import column
+
+    if not joints:
+        return np.zeros((0, int(np.count_nonzero(judged))))
+    return np.stack([column(frames, f"{prefix}{joint}") for joint in joints])[:, judged]
+
+
+def _abs_error_stats_rows(errors_rad: np.ndarray) -> list[tuple]:
+    """:func:`_abs_error_stats` of each row of ``(k, m)`` errors: the same numbers (a row's
+    mean is the 1-D mean of its finite entries, its maximum the first largest)."""
+    finite = np.isfinite(errors_rad)
+    counts = np.count_nonzero(finite, axis=1).tolist()
+    peaks = np.argmax(np.where(finite, errors_rad, -np.inf), axis=1).tolist() \
+        if errors_rad.shape[1] else [0] * len(errors_rad)
+    out = []
+    for k, (n, row) in enumerate(zip(counts, peaks, strict=True)):
+        if n == 0:
+            out.append((math.nan, math.nan, None, 0))
+            continue
+        values = errors_rad[k] if n == errors_rad.shape[1] else errors_rad[k][finite[k]]
+        out.append((float(values.mean()), float(errors_rad[k, row]), int(row), n))
+    return out
 
 
 def truth_error_table(frames: pd.DataFrame) -> pd.DataFrame:
