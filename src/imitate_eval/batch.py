@@ -613,7 +613,10 @@ def assemble_table(parts: Sequence[pd.DataFrame], labels: Sequence[str],
     order = np.lexsort((table["variant"].map(rank).to_numpy(dtype=float),
                         table["session"].map(position).to_numpy(dtype=float)))
     table = table.iloc[order].reset_index(drop=True)
-    table = table.astype({c: "Int64" for c in _NULLABLE_INTEGERS if c in table.columns})
+    # Column by column: astype with a mapping walks (and copies) every one of the ~300 columns.
+    for c in _NULLABLE_INTEGERS:
+        if c in table.columns and table[c].dtype != "Int64":
+            table[c] = table[c].astype("Int64")
     return _order_columns(table)
 
 
