@@ -7,6 +7,7 @@ the run directory atomically (built in a temporary folder, renamed into place wh
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import platform
@@ -328,6 +329,13 @@ def truth_errors(frames: FrameColumns) -> tuple[float, float]:
 
 
 def versions() -> dict[str, str]:
+    """The versions of the tool and of its main libraries (a copy: summary.json's)."""
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> dict[str, str]:
+    # Once per process: matplotlib works its version out on every read (~0.3 ms a session).
     import clarabel
     import matplotlib
     import pinocchio
