@@ -812,8 +812,10 @@ class Recorder:
         needs = self.needs_projection[frame_tick]
         out_q = np.empty((n, robot.nq))
         projection_flags = np.zeros(n, dtype=np.int64)
+        taus, needs = frame_tau.tolist(), needs.tolist()
         for i in range(n):
-            out_q[i] = robot.integrate(frame_q[i], frame_v[i], frame_tau[i])
+            # robot.integrate without its checks (the recorder's own float64 rows)
+            integrate_configuration(frame_q[i], frame_v[i], taus[i], out_q[i])
             if needs[i]:
                 projection = context.projector.project(out_q[i],
                                                        self.contacts[frame_tick[i]])
