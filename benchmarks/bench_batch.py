@@ -30,7 +30,11 @@
 
 Timings depend on what else runs on the machine (the 1-minute load average is recorded): the
 ratios come from one run, and each row's CPU time (``session_cpu_ms``) gives the cost of a
-session on idle cores, ``idle_estimate_per_session_wall_ms`` = mean CPU time / 2 workers.
+session on idle cores, ``idle_estimate_per_session_wall_ms`` = mean CPU time / 2 workers;
+``idle_estimate_with_command_per_session_wall_ms`` adds the command's own CPU time per further
+session (``command_cpu_ms_per_further_session``, from the two runs' ``command_cpu_s``: rows
+collected, checkpoints), which shares the cores with the workers; the ``*_idle_estimate`` NTU
+hours are from it.
 """
 
 from __future__ import annotations
@@ -114,19 +118,32 @@ def make_sessions(folder: Path, n: int = N_SESSIONS) -> tuple[Path, Path]:
 
 
 def _run(arguments: list[str]) -> float:
+    return _run_with_cpu(arguments)[0]
+
+
+def _run_with_cpu(arguments: list[str]) -> tuple[float, float]:
+    """Wall time of the command, and the CPU time of its own process (resource's children
+    usage: the command and what it reaps; the batch's workers are reaped by the forkserver,
+    not by the command, so their CPU time is not in it: sessions.parquet has theirs)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     subprocess.run(_command() + arguments, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
-    return time.perf_counter() - started
+    wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def _batch(inputs: list[str], out: Path) -> dict:
-    wall = _run(["batch", *inputs, "--out", str(out), "--jobs", str(JOBS)])
+    wall, command_cpu = _run_with_cpu(["batch", *inputs, "--out", str(out), "--jobs", str(JOBS)])
     table = pd.read_parquet(out / "sessions.parquet")
     n = int(table["session"].nunique())
     ok = table[table["status"] == "ok"]
     figures = {"sessions": n, "failed": int((table["status"] != "ok").sum()),
-               "wall_s": round(wall, 2), "per_session_wall_ms": round(1e3 * wall / n, 2)}
+               "wall_s": round(wall, 2), "per_session_wall_ms": round(1e3 * wall / n, 2),
+               "command_cpu_s": round(command_cpu, 2)}
     for column in ("read_ms", "pipeline_ms", "row_ms", "session_ms", "session_cpu_ms"):
         figures[f"worker_mean_{column}"] = round(float(ok[column].mean()), 2)
     # CPU time is what a session costs whatever else runs; with JOBS workers on JOBS idle cores
@@ -191,8 +208,9 @@ def _plain_loop(paths: list[Path]) -> dict:
 def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
     """CPU time (``time.process_time``) of each stage of a batch session, in one warm process,
     per session: the content hash, reading, the floor (find and level), mapping, modes,
-    simulation, similarity, the frames table (with the evaluated flags and the robot's
-    dynamics), the summary and the row; the stages are those of
+    simulation, similarity, the frames table's columns (with the evaluated flags and the
+    robot's dynamics; the DataFrame itself is built only when a run folder is written), the
+    summary and the row; the stages are those of
     :func:`imitate_eval.pipeline.run_pipeline`, called one by one. The first pass over the
     sessions warms up and is not counted."""
     from imitate_eval import pipeline
@@ -234,14 +252,12 @@ def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
             columns["evaluated"] = pipeline.evaluated_frames(columns, config.evaluation)
             columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q,
                                                            similarity.sole_poses))
-            frames = pd.DataFrame(columns)
             stamps.append(time.process_time())
             summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, columns)
             summary["floor"] = floor.describe()
             stamps.append(time.process_time())
             result_row(pipeline.RunResult(session, robot, config, "galvvj", mapping, plan, sim,
-                                          similarity, frames, summary, floor, levelled,
-                                          columns))
+                                          similarity, None, summary, floor, levelled, columns))
             stamps.append(time.process_time())
             if rep:  # the first pass warms up
                 for name, before, after in zip(names, stamps[:-1], stamps[1:], strict=True):
@@ -285,6 +301,10 @@ def run() -> dict:
     n, n_small = batch_skeleton["sessions"], small["sessions"]
     marginal_s = (batch_skeleton["wall_s"] - small["wall_s"]) / (n - n_small)
     fixed_s = small["wall_s"] - n_small * marginal_s
+    # The command's own CPU time per further session (collecting rows, checkpoints): it shares
+    # the two cores with the workers, so the idle estimate counts it too.
+    command_ms = 1e3 * (batch_skeleton["command_cpu_s"] - small["command_cpu_s"]) / (n - n_small)
+    idle_ms = (batch_skeleton["worker_mean_session_cpu_ms"] + command_ms) / JOBS
 
     def hours(takes: int) -> float:
         return round((fixed_s + takes * marginal_s) / 3600, 2)
@@ -313,11 +333,12 @@ def run() -> dict:
         "ntu120_hours_batch": hours(NTU_120_TAKES),
         "ntu120_hours_map": round(NTU_120_TAKES * maps["per_session_wall_ms"] / 3.6e6, 1),
         "sessions_per_hour_batch": round(3600 / marginal_s),
-        # From CPU time (what a session costs on idle cores, whatever else ran meanwhile).
-        "ntu60_hours_idle_estimate": round(
-            NTU_60_TAKES * batch_skeleton["idle_estimate_per_session_wall_ms"] / 3.6e6, 2),
-        "ntu120_hours_idle_estimate": round(
-            NTU_120_TAKES * batch_skeleton["idle_estimate_per_session_wall_ms"] / 3.6e6, 2),
+        # From CPU time (what a session costs on idle cores, whatever else ran meanwhile): the
+        # workers' per session and the command's own per further session, over the 2 cores.
+        "command_cpu_ms_per_further_session": round(command_ms, 2),
+        "idle_estimate_with_command_per_session_wall_ms": round(idle_ms, 2),
+        "ntu60_hours_idle_estimate": round(NTU_60_TAKES * idle_ms / 3.6e6, 2),
+        "ntu120_hours_idle_estimate": round(NTU_120_TAKES * idle_ms / 3.6e6, 2),
     }
 
 
