@@ -81,8 +81,11 @@ _SUMMARY_SKIPPED = ("session", "variant", "robot", "settings", "versions")
 
 #: An interrupted run loses at most the sessions finished since the last write of
 #: sessions.parquet: rewritten after at least this many seconds, and never more often than
-#: keeps its writing below 1/_CHECKPOINT_SHARE of the run.
-CHECKPOINT_MIN_S = 5.0
+#: keeps its writing below 1/_CHECKPOINT_SHARE of the run. Each write of the whole table costs
+#: the command 0.1-0.2 s of CPU even when small (some 300 columns), time taken from the two
+#: workers' cores: every 5 s that was ~3 ms a session; every 30 s, under 1 ms (and a kill -9
+#: loses at most 30 s of work; Ctrl-C and SIGTERM lose nothing finished).
+CHECKPOINT_MIN_S = 30.0
 _CHECKPOINT_SHARE = 20.0
 
 # NTU RGB+D file names: setup, camera, performer, replication, action (Shahroudy et al. 2016).
