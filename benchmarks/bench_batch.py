@@ -27,6 +27,10 @@
 * ``plain_loop``: the library's pipeline (read, ``pipeline.run_pipeline``) in a loop in two
   warm processes over the skeleton sessions, from a barrier after their warm-up to the last
   one done: the work itself, without the batch's rows, files and bookkeeping.
+* ``plain_pipeline_loop_rounds``: the same loop on the first ``N_ROUND_SESSIONS`` sessions,
+  ``N_ROUNDS`` times, and the least wall time per session; with ``--reference SRC``
+  (``benchmarks/run.py``) alternating with the package in SRC (e.g. main's ``src``, from
+  ``git archive main src | tar -x -C DIR``), and the ratio of the two least times.
 
 Timings depend on what else runs on the machine (the 1-minute load average is recorded): the
 ratios come from one run, and each row's CPU time (``session_cpu_ms``) gives the cost of a
@@ -55,6 +59,8 @@ N_SESSIONS = 540
 N_SMALL = 60
 N_MAP = 16
 N_STAGES = 30
+N_ROUNDS = 4
+N_ROUND_SESSIONS = 160
 FRAMES = 90
 STRIDE = 45
 NTU_60_TAKES = 56_880
@@ -172,7 +178,9 @@ def _maps(paths: list[Path], out: Path) -> dict:
         "per_session_wall_ms": round(1e3 * wall / len(paths), 1)}
 
 
-def _loop_worker(paths: list[str], barrier, results) -> None:
+def _loop_worker(paths: list[str], barrier, results, src: str | None = None) -> None:
+    if src is not None:   # another version of the package (the reference)
+        sys.path.insert(0, src)
     from imitate_eval import pipeline
     from imitate_eval.batch import BatchSettings, warm_worker
     from imitate_eval.ingest import read_session
@@ -186,12 +194,12 @@ def _loop_worker(paths: list[str], barrier, results) -> None:
     results.put(time.perf_counter())
 
 
-def _plain_loop(paths: list[Path]) -> dict:
+def _plain_loop(paths: list[Path], src: str | None = None) -> dict:
     context = multiprocessing.get_context("spawn")
     barrier = context.Barrier(JOBS + 1)
     results = context.Queue()
     workers = [context.Process(target=_loop_worker, args=([str(p) for p in paths[k::JOBS]],
-                                                          barrier, results))
+                                                          barrier, results, src))
                for k in range(JOBS)]
     for worker in workers:
         worker.start()
@@ -203,6 +211,25 @@ def _plain_loop(paths: list[Path]) -> dict:
     wall = finished - started
     return {"sessions": len(paths), "wall_s": round(wall, 2),
             "per_session_wall_ms": round(1e3 * wall / len(paths), 2)}
+
+
+def plain_loop_rounds(paths: list[Path], reference_src: str | None = None,
+                      rounds: int = N_ROUNDS) -> dict:
+    """The plain loop on ``paths``, ``rounds`` times (alternating with the package in
+    ``reference_src`` when given): wall per session of each round, and the least. On a machine
+    shared with other work the least of several rounds is the closest to idle cores (the load
+    only ever adds), and alternating gives both versions the same chances."""
+    this, other = [], []
+    for _ in range(rounds):
+        this.append(_plain_loop(paths)["per_session_wall_ms"])
+        if reference_src:
+            other.append(_plain_loop(paths, reference_src)["per_session_wall_ms"])
+    figures = {"sessions": len(paths), "rounds_ms": this, "least_ms": min(this)}
+    if reference_src:
+        figures.update(reference_src=reference_src, reference_rounds_ms=other,
+                       reference_least_ms=min(other),
+                       least_over_reference_least=round(min(this) / min(other), 3))
+    return figures
 
 
 def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
@@ -297,6 +324,8 @@ def run() -> dict:
                              _batch([str(parquet_dir)], tmp_path / "out-parquet"))
         maps = _say("map per session", _maps(skeletons[:N_MAP], tmp_path / "maps"))
         stages = _say("CPU per stage", stage_cpu_ms(skeletons[:N_STAGES]))
+        rounds = _say("plain loop, rounds", plain_loop_rounds(
+            skeletons[:N_ROUND_SESSIONS], os.environ.get("IMITATE_EVAL_REFERENCE")))
 
     n, n_small = batch_skeleton["sessions"], small["sessions"]
     marginal_s = (batch_skeleton["wall_s"] - small["wall_s"]) / (n - n_small)
@@ -323,6 +352,7 @@ def run() -> dict:
         "resume_wall_s": round(resume_s, 2),
         "map_one_subprocess_per_session": maps,
         "plain_pipeline_loop": loop,
+        "plain_pipeline_loop_rounds": rounds,
         "stage_cpu_ms_per_session": stages,
         "map_over_batch_per_session": round(maps["per_session_wall_ms"]
                                             / batch_skeleton["per_session_wall_ms"], 1),
