@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from imitate_eval import report
 from imitate_eval.cli import app
 from imitate_eval.config import config_from_dict
 from imitate_eval.pipeline import run_pipeline
@@ -207,6 +208,21 @@ def test_other_robot_presets_run(tmp_path):
                 values = result.frames[f"{prefix}{joint}"]
                 assert values.between(romeo.lower_rad[k] - slack, romeo.upper_rad[k] + slack).all()
     assert result.summary["com_outside_support_steps"] == 0
+    # The NAO-posed truth is compared by role, under Romeo's own joint names: its ShoulderYaw
+    # plays ShoulderRoll, its ElbowRoll the twist and its ElbowYaw the bend.
+    assert result.summary["truth_robot"] == "nao"
+    assert result.summary["joint_roles"]["LElbowYaw"] == "LElbowRoll"
+    np.testing.assert_array_equal(result.frames["true_LShoulderYaw"],
+                                  synth.session.truth_rad["LShoulderRoll"])
+    np.testing.assert_array_equal(result.frames["true_LElbowYaw"],
+                                  synth.session.truth_rad["LElbowRoll"])
+    assert "true_LShoulderRoll" not in result.frames and "true_HeadYaw" not in result.frames
+    roles = report.run_roles(result.summary)
+    table = report.joint_error_table(result.frames, roles)
+    assert list(table["joint"][:3]) == ["LShoulderPitch", "LShoulderYaw", "LElbowYaw"]
+    assert np.isfinite(table["mean_abs_error_rad"]).all() and (table["frames_skipped"] == 0).all()
+    truth = report.truth_error_table(result.frames, roles)
+    assert len(truth) == len(synth.session.truth_rad) and (truth["frames_compared"] > 0).all()
 
 
 def _lowest_point_height(points_m, side: str) -> np.ndarray:

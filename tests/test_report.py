@@ -156,6 +156,54 @@ def test_trajectories_with_a_joint_not_driven(tmp_path):
         report.plot_trajectories(frames, "middle", tmp_path / "x.png")
 
 
+#: A Romeo-like run: the robot names joints after their motion in their own link's frame, so
+#: its LElbowYaw bends the elbow (the role NAO's LElbowRoll plays) and its LElbowRoll is the
+#: upper arm's twist; summary.json says which role each joint plays.
+ROMEO_ROLES = {"LShoulderYaw": "LShoulderRoll", "LElbowYaw": "LElbowRoll",
+               "LElbowRoll": "LElbowYaw"}
+
+
+def romeo_like_frames() -> pd.DataFrame:
+    frames = hand_frames()
+    n = len(frames)
+    for joint, error in (("LShoulderYaw", 0.05), ("LElbowYaw", 0.2), ("LElbowRoll", 0.7)):
+        frames[f"target_{joint}"] = 0.0
+        frames[f"human_{joint}"] = 0.0
+        frames[f"robot_{joint}"] = np.full(n, error)
+        frames[f"true_{joint}"] = 0.0
+    return frames
+
+
+def test_table_1_goes_by_role_with_the_robots_own_names():
+    table = report.joint_error_table(romeo_like_frames(), ROMEO_ROLES)
+    # The key roles in Table-1 order: LShoulderRoll is played by LShoulderYaw, LElbowRoll by
+    # LElbowYaw; Romeo's LElbowRoll (the twist, NAO's ElbowYaw) is no key joint.
+    assert list(table["joint"]) == ["LShoulderYaw", "LElbowYaw", "LHipPitch", "RShoulderPitch",
+                                    "RKneePitch", "HeadYaw", "LElbowRoll"]
+    rows = table.set_index("joint")
+    assert rows.loc["LElbowYaw", "role"] == "LElbowRoll"
+    assert rows.loc["LElbowRoll", "role"] == "LElbowYaw"
+    assert rows.loc["LHipPitch", "role"] == "LHipPitch"
+    assert rows.loc["LElbowYaw", "mean_abs_error_rad"] == pytest.approx(0.2)
+    truth = report.truth_error_table(romeo_like_frames(), ROMEO_ROLES)
+    assert list(truth["joint"]) == ["LShoulderYaw", "LElbowYaw", "LHipPitch", "LElbowRoll"]
+    assert (truth["frames_compared"] > 0).all()
+    text = report.report_markdown(romeo_like_frames(), {"robot": "romeo",
+                                                        "joint_roles": ROMEO_ROLES})
+    assert "| LElbowYaw | LElbowRoll | 2.0000e-01 |" in text
+
+
+def test_the_trajectory_panels_show_the_joint_playing_each_key_role():
+    frames = romeo_like_frames()
+    left = report._side_joints("left", frames, ROMEO_ROLES)
+    assert left == ("LShoulderPitch", "LShoulderYaw", "LElbowYaw", "LHipRoll", "LHipPitch",
+                    "LKneePitch")
+    assert report.joint_label("LShoulderYaw", ROMEO_ROLES) == "LShoulderYaw (LShoulderRoll)"
+    assert report.joint_label("LHipPitch", ROMEO_ROLES) == "LHipPitch"
+    # Without roles (a NAO run, or one made before them) every joint plays its own name.
+    assert report._side_joints("left", frames, None)[1:3] == ("LShoulderRoll", "LElbowRoll")
+
+
 @pytest.mark.parametrize("missing", ["frames.parquet", "summary.json"])
 def test_missing_file_is_a_clear_error(tmp_path, missing):
     run_dir = write_run(tmp_path / "run")

@@ -77,7 +77,7 @@ LEADING_COLUMNS = ("session", "variant", "status", "path", "content_hash", "file
 TIMING_COLUMNS = (*pipeline.TIMING_KEYS, "read_ms", "pipeline_ms", "row_ms", "write_ms",
                   "session_ms", "session_cpu_ms", "worker")
 #: summary.json entries that are not figures of the row (kept elsewhere or as keys).
-_SUMMARY_SKIPPED = ("session", "variant", "robot", "settings", "versions")
+_SUMMARY_SKIPPED = ("session", "variant", "robot", "settings", "versions", "joint_roles")
 
 #: An interrupted run loses at most the sessions finished since the last write of
 #: sessions.parquet: rewritten after at least this many seconds, and never more often than
@@ -347,7 +347,7 @@ def result_row(result) -> dict[str, Any]:
                           ("truth", truth_error_table(result.frames))):
         # Column by column (DataFrame.to_dict builds a Series per row: ~5 ms a table).
         joints = table["joint"].tolist()
-        for column in table.columns.drop("joint"):
+        for column in table.columns.drop(["joint", "role"]):
             row.update({f"{prefix}_{joint}_{column}": value
                         for joint, value in zip(joints, table[column].tolist(), strict=True)})
     return row

@@ -68,7 +68,7 @@ SESSION_NAME_KEY = "session"
 NUMERIC_SUMMARY_KEYS = ("frames", "valid_frames", "mean_wbf", "mean_llf", "min_wbf", "min_llf",
                         "com_outside_support_steps")
 #: joint_errors.csv columns that hold text; every other column holds numbers.
-TEXT_JOINT_COLUMNS = ("joint", "max_phase")
+TEXT_JOINT_COLUMNS = ("joint", "max_phase", "role")
 #: summary.json section of the run's settings: its differences are listed first, since the
 #: other differences usually follow from them.
 SETTINGS_KEY = "settings"

@@ -93,11 +93,15 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
                           frame_numbers=session.frame)
     similarity = evaluate_similarity(robot, simulation.q, levelled.points_m,
                                      AngleRules.from_config(config.mapping))
-    frames = frames_table(session, mapping, plan, simulation, similarity)
+    truth, truth_owner = robot_truth(session, robot)
+    frames = frames_table(session, mapping, plan, simulation, similarity, truth)
     frames["evaluated"] = evaluated_frames(frames, config.evaluation)
     frames = with_robot_dynamics(frames, robot, config, simulation.q)
     summary = summarize(session, robot, config, variant, mapping, simulation, frames)
     summary["floor"] = floor.describe()
+    summary["joint_roles"] = joint_roles(robot, mapping.joint_names)
+    if session.truth_rad:
+        summary["truth_robot"] = truth_owner
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
                      frames, summary, floor, levelled)
 
@@ -121,9 +125,37 @@ def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
                             path=session.source)
 
 
+def robot_roles(robot) -> dict[str, str]:
+    """Role -> joint of a robot (a duck-typed robot without roles: its canonical joints)."""
+    roles = getattr(robot, "roles", None)
+    if roles is None:
+        roles = {c: joint for c, (joint, _, _) in getattr(robot, "canonical", {}).items()}
+    return dict(roles)
+
+
+def joint_roles(robot, joints) -> dict[str, str]:
+    """``summary.json``'s ``joint_roles``: each driven joint -> the role it plays, for the joints
+    whose role is not their own name (none on NAO, whose names are the roles)."""
+    role_of = {joint: role for role, joint in robot_roles(robot).items()}
+    return {joint: role_of[joint] for joint in joints
+            if joint in role_of and role_of[joint] != joint}
+
+
+def robot_truth(session: Session, robot) -> tuple[dict[str, np.ndarray], str | None]:
+    """The session's ground truth named after the robot's joints (matched by role when it was
+    posed for another robot), and the robot it was posed for
+    (:func:`~imitate_eval.robot_description.truth_in_robot_joints`)."""
+    from .robot_description import truth_in_robot_joints
+
+    return truth_in_robot_joints(session.truth_rad, str(getattr(robot, "name", "robot")),
+                                 robot_roles(robot))
+
+
 def frames_table(session: Session, mapping: MappingResult, plan: ModePlan,
-                 simulation: SimulationResult, similarity: SimilarityResult) -> pd.DataFrame:
-    """The ``frames.parquet`` table: one row per input frame, in input order."""
+                 simulation: SimulationResult, similarity: SimilarityResult,
+                 truth: dict[str, np.ndarray] | None = None) -> pd.DataFrame:
+    """The ``frames.parquet`` table: one row per input frame, in input order (``truth``: the
+    ground truth in the robot's joint names, default the session's own)."""
     columns: dict[str, Any] = {
         "frame": session.frame,
         "time_s": session.time_s,
@@ -137,7 +169,7 @@ def frames_table(session: Session, mapping: MappingResult, plan: ModePlan,
         if name in robot_index:
             columns[f"robot_{name}"] = simulation.robot_rad[:, robot_index[name]]
         columns[f"human_{name}"] = mapping.human_rad[:, j]
-    for name, values in session.truth_rad.items():
+    for name, values in (session.truth_rad if truth is None else truth).items():
         columns[f"true_{name}"] = values
     columns.update(similarity.columns())
     for axis, values in zip("xyz", np.asarray(simulation.com_m).T, strict=True):

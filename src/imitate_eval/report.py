@@ -31,7 +31,8 @@ import pandas as pd
 from .atomic import write_atomic, write_text_atomic
 from .errors import RunDirectoryError
 
-#: The paper's twelve key joints, in the order of its Table 1 (left side, then right side).
+#: The paper's twelve key joints, in the order of its Table 1 (left side, then right side): NAO's
+#: names, which are also the roles (``robot_description.ROLES``) another robot's joints play.
 KEY_JOINTS: tuple[str, ...] = (
     "LShoulderPitch", "LShoulderRoll", "LElbowRoll", "LHipRoll", "LHipPitch", "LKneePitch",
     "RShoulderPitch", "RShoulderRoll", "RElbowRoll", "RHipRoll", "RHipPitch", "RKneePitch",
@@ -57,9 +58,10 @@ _LINK_LABEL: dict[str, str] = {
 JOINT_ERROR_COLUMNS = ("joint", "mean_abs_error_rad", "max_abs_error_rad", "max_phase",
                        "max_time_s", "limit_mean_abs_error_rad", "limit_max_abs_error_rad",
                        "tracking_mean_abs_error_rad", "tracking_max_abs_error_rad",
-                       "frames_compared", "frames_skipped")
+                       "frames_compared", "frames_skipped", "role")
 TRUTH_ERROR_COLUMNS = ("joint", "mapping_mean_abs_error_rad", "mapping_max_abs_error_rad",
-                       "robot_mean_abs_error_rad", "robot_max_abs_error_rad", "frames_compared")
+                       "robot_mean_abs_error_rad", "robot_max_abs_error_rad", "frames_compared",
+                       "role")
 
 FRAMES_FILE = "frames.parquet"
 SUMMARY_FILE = "summary.json"
@@ -87,13 +89,39 @@ _FIGURE_DPI = 100
 # Tables
 # --------------------------------------------------------------------------------------------
 
-def driven_joints(frames: pd.DataFrame) -> list[str]:
-    """Joints with both ``robot_J`` and ``human_J`` columns: key joints in Table-1 order first,
-    then the others in the order of their ``robot_J`` columns."""
+def run_roles(summary: Mapping[str, Any] | None) -> dict[str, str]:
+    """Robot joint -> role, from ``summary.json``'s ``joint_roles``, which lists the joints whose
+    role is not their own name (none for NAO, and none in a run made before roles): every other
+    joint plays its own name."""
+    roles = (summary or {}).get("joint_roles")
+    return {str(k): str(v) for k, v in roles.items()} if isinstance(roles, Mapping) else {}
+
+
+def role_of(joint: str, roles: Mapping[str, str] | None) -> str:
+    """The role a joint plays (its own name where the run records none)."""
+    return (roles or {}).get(joint, joint)
+
+
+def joint_label(joint: str, roles: Mapping[str, str] | None) -> str:
+    """``LShoulderYaw (LShoulderRoll)``: a joint with the role it plays, where that differs."""
+    role = role_of(joint, roles)
+    return joint if role == joint else f"{joint} ({role})"
+
+
+def key_joints(have: Sequence[str], roles: Mapping[str, str] | None = None) -> list[str]:
+    """The robot joints among ``have`` that play the paper's key roles, in Table-1 order."""
+    by_role = {role_of(joint, roles): joint for joint in have}
+    return [by_role[role] for role in KEY_JOINTS if role in by_role]
+
+
+def driven_joints(frames: pd.DataFrame, roles: Mapping[str, str] | None = None) -> list[str]:
+    """Joints with both ``robot_J`` and ``human_J`` columns: those playing the key roles in
+    Table-1 order first (``roles``: robot joint -> role, :func:`run_roles`), then the others in
+    the order of their ``robot_J`` columns."""
     have = [c[len("robot_"):] for c in frames.columns
             if c.startswith("robot_") and f"human_{c[len('robot_'):]}" in frames.columns]
-    key = [j for j in KEY_JOINTS if j in have]
-    return key + [j for j in have if j not in KEY_JOINTS]
+    key = key_joints(have, roles)
+    return key + [j for j in have if j not in key]
 
 
 def phase_letters(modes: Iterable[Any]) -> np.ndarray:
@@ -119,13 +147,16 @@ def _abs_error_stats(errors_rad: np.ndarray) -> tuple[float, float, int | None, 
     return float(errors_rad[finite].mean()), float(errors_rad[row]), row, n
 
 
-def joint_error_table(frames: pd.DataFrame) -> pd.DataFrame:
+def joint_error_table(frames: pd.DataFrame,
+                      roles: Mapping[str, str] | None = None) -> pd.DataFrame:
     """The paper's Table 1: ``|robot_J - human_J|`` per driven joint over the evaluated frames,
     and its two causes.
 
     Args:
         frames: a frames.parquet table (``mode``, ``time_s``, ``robot_J``, ``human_J``,
             ``target_J`` columns; ``evaluated`` where the run has it).
+        roles: robot joint -> the role it plays (:func:`run_roles`); the key roles' joints come
+            first and each row names its role.
 
     Returns:
         One row per joint (key joints first, in Table-1 order, then the other driven joints):
@@ -146,7 +177,7 @@ def joint_error_table(frames: pd.DataFrame) -> pd.DataFrame:
     letters = phase_letters(frames["mode"])
     time_s = frames["time_s"].to_numpy(dtype=float)
     rows = []
-    for joint in driven_joints(frames):
+    for joint in driven_joints(frames, roles):
         robot = frames[f"robot_{joint}"].to_numpy(dtype=float)
         human = frames[f"human_{joint}"].to_numpy(dtype=float)
         mean, peak, row, n = _abs_error_stats(angle_error(robot, human))
@@ -159,24 +190,27 @@ def joint_error_table(frames: pd.DataFrame) -> pd.DataFrame:
             split = [math.nan] * 4
         rows.append((joint, mean, peak, "" if row is None else letters[row],
                      math.nan if row is None else float(time_s[row]), *split, n,
-                     len(frames) - n))
+                     len(frames) - n, role_of(joint, roles)))
     table = pd.DataFrame(rows, columns=list(JOINT_ERROR_COLUMNS))
     return table.astype({"frames_compared": "int64", "frames_skipped": "int64"})
 
 
-def truth_error_table(frames: pd.DataFrame) -> pd.DataFrame:
+def truth_error_table(frames: pd.DataFrame,
+                      roles: Mapping[str, str] | None = None) -> pd.DataFrame:
     """Errors against the ground truth ``true_J`` of synthetic demonstrators, per joint.
 
     ``mapping_*`` is ``|target_J - true_J|`` (what GA-LVVJ recovered, after clamping),
     ``robot_*`` is ``|robot_J - true_J|`` (what the robot finally did), over the evaluated
-    frames; NaN frames are skipped. Joints in the same order as :func:`joint_error_table`;
-    empty when there is no ``true_J``.
+    frames; NaN frames are skipped. Joints in the same order as :func:`joint_error_table`
+    (``roles`` as there; a truth posed for another robot is already named after this robot's
+    joints, by role: ``pipeline.robot_truth``); empty when there is no ``true_J``.
     """
     from .pipeline import angle_error, evaluated_rows
 
     frames = evaluated_rows(frames)
     truth = [c[len("true_"):] for c in frames.columns if c.startswith("true_")]
-    ordered = [j for j in KEY_JOINTS if j in truth] + [j for j in truth if j not in KEY_JOINTS]
+    key = key_joints(truth, roles)
+    ordered = key + [j for j in truth if j not in key]
     rows = []
     for joint in ordered:
         true = frames[f"true_{joint}"].to_numpy(dtype=float)
@@ -190,7 +224,7 @@ def truth_error_table(frames: pd.DataFrame) -> pd.DataFrame:
             else:
                 mean, peak = math.nan, math.nan
             stats += [mean, peak]
-        rows.append((joint, *stats, compared))
+        rows.append((joint, *stats, compared, role_of(joint, roles)))
     table = pd.DataFrame(rows, columns=list(TRUTH_ERROR_COLUMNS))
     return table.astype({"frames_compared": "int64"})
 
@@ -306,24 +340,34 @@ def _first_handles(axes) -> list:
     return []
 
 
-def _side_joints(side: str) -> tuple[str, ...]:
+def _side_joints(side: str, frames: pd.DataFrame,
+                 roles: Mapping[str, str] | None) -> tuple[str, ...]:
+    """The six key roles of one side, each as the robot joint that plays it (the role's own
+    name where the run has no such joint)."""
     key = side.strip().lower()
     if key in ("left", "l"):
-        return KEY_JOINTS[:6]
-    if key in ("right", "r"):
-        return KEY_JOINTS[6:]
-    raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+        wanted = KEY_JOINTS[:6]
+    elif key in ("right", "r"):
+        wanted = KEY_JOINTS[6:]
+    else:
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    have = [c[len("robot_"):] for c in frames.columns if c.startswith("robot_")]
+    by_role = {role_of(joint, roles): joint for joint in have}
+    return tuple(by_role.get(role, role) for role in wanted)
 
 
-def plot_trajectories(frames: pd.DataFrame, side: str, path: str | Path) -> Path:
+def plot_trajectories(frames: pd.DataFrame, side: str, path: str | Path,
+                      roles: Mapping[str, str] | None = None) -> Path:
     """Figures 11/12: the six key joints of one side, ``human_J`` and ``robot_J`` over time.
 
     Args:
         frames: a frames.parquet table.
         side: ``"left"`` or ``"right"``.
         path: PNG to write (atomically).
+        roles: robot joint -> role (:func:`run_roles`): each panel shows the robot joint that
+            plays the key role, titled with the joint's own name (and the role it plays).
     """
-    joints = _side_joints(side)
+    joints = _side_joints(side, frames, roles)
     plt = _pyplot()
     with plt.style.context("default"):
         fig, axes = _figure(3, 2, (11.0, 8.5), top=0.93, bottom=0.1)
@@ -340,14 +384,15 @@ def plot_trajectories(frames: pd.DataFrame, side: str, path: str | Path) -> Path
             else:
                 ax.text(0.5, 0.5, "not driven in this run", ha="center", va="center",
                         transform=ax.transAxes, color="0.4")
-            ax.set_title(f"({letter}) {joint}", loc="left", fontsize="medium")
+            ax.set_title(f"({letter}) {joint_label(joint, roles)}", loc="left",
+                         fontsize="medium")
             ax.set_ylabel("angle (rad)")
             ax.grid(alpha=0.3)
         for ax in axes[-1]:
             ax.set_xlabel("time (s)")
         _figure_legend(fig, _first_handles(axes) + _phase_handles(runs))
-        fig.suptitle(f"{'Left' if joints[0][0] == 'L' else 'Right'} key joint angles: "
-                     "human skeleton model vs robot", fontsize="large")
+        fig.suptitle(f"{'Left' if side.strip().lower()[0] == 'l' else 'Right'} key joint "
+                     "angles: human skeleton model vs robot", fontsize="large")
         return _save_figure(fig, path)
 
 
@@ -761,7 +806,8 @@ def report_markdown(frames: pd.DataFrame, summary: Mapping[str, Any],
 
     ``animation_note`` is None when ``animation.gif`` was written beside it, else why not.
     """
-    joint_errors = joint_error_table(frames) if joint_errors is None else joint_errors
+    roles = run_roles(summary)
+    joint_errors = joint_error_table(frames, roles) if joint_errors is None else joint_errors
     versions = summary.get("versions") or {}
     title = summary.get("session") or "run"
     lines = [f"# imitate-eval run report: {_fmt(title)}", ""]
@@ -833,23 +879,33 @@ def report_markdown(frames: pd.DataFrame, summary: Mapping[str, Any],
               "filters and the robot's speed cost). Frames where either angle is missing are "
               "skipped and counted.", ""]
     lines += _md_table(
-        ("joint", "mean error (rad)", "max error (rad)", "phase of max", "time of max (s)",
-         "limits mean (rad)", "tracking mean (rad)", "frames compared", "frames skipped"),
-        [(r.joint, _fmt(r.mean_abs_error_rad, "e"), _fmt(r.max_abs_error_rad, "e"),
+        ("joint", "role", "mean error (rad)", "max error (rad)", "phase of max",
+         "time of max (s)", "limits mean (rad)", "tracking mean (rad)", "frames compared",
+         "frames skipped"),
+        [(r.joint, role_of(r.joint, roles), _fmt(r.mean_abs_error_rad, "e"),
+          _fmt(r.max_abs_error_rad, "e"),
           (str(r.max_phase) or "n/a").replace("*", "\\*"), _fmt(r.max_time_s, "g"),
           _fmt(r.limit_mean_abs_error_rad, "e"), _fmt(r.tracking_mean_abs_error_rad, "e"),
           _fmt(int(r.frames_compared)), _fmt(int(r.frames_skipped)))
          for r in joint_errors.itertuples()]) + [""]
 
-    truth = truth_error_table(frames)
+    truth = truth_error_table(frames, roles)
     if len(truth):
         lines += ["## Error against the ground truth", "",
                   "The demonstrator was posed with known angles (`true_J`): mapping = "
                   "|target_J - true_J| (GA-LVVJ after clamping), robot = |robot_J - true_J|.", ""]
+        owner = summary.get("truth_robot")
+        if owner and owner != summary.get("robot"):
+            lines += [f"The demonstrator was posed with {_fmt(owner)}'s joint angles; each is "
+                      f"compared with this robot's joint that plays the same role. Where the "
+                      f"two robots' axes differ, so do their angles for one pose, and that "
+                      f"difference counts as error here (`imitate-eval synth --robot "
+                      f"{_fmt(summary.get('robot'))}` poses a demonstrator by this robot's own "
+                      f"joints).", ""]
         lines += _md_table(
-            ("joint", "mapping mean (rad)", "mapping max (rad)", "robot mean (rad)",
+            ("joint", "role", "mapping mean (rad)", "mapping max (rad)", "robot mean (rad)",
              "robot max (rad)", "frames"),
-            [(r.joint, _fmt(r.mapping_mean_abs_error_rad, "e"),
+            [(r.joint, role_of(r.joint, roles), _fmt(r.mapping_mean_abs_error_rad, "e"),
               _fmt(r.mapping_max_abs_error_rad, "e"), _fmt(r.robot_mean_abs_error_rad, "e"),
               _fmt(r.robot_max_abs_error_rad, "e"), _fmt(int(r.frames_compared)))
              for r in truth.itertuples()]) + [""]
@@ -930,15 +986,18 @@ def _robot_of_run(summary: Mapping[str, Any], robot) -> tuple[Any, str | None]:
 ANIMATION_SKIPPED = "not drawn in this run (animation turned off)"
 
 
-def write_tables(run_dir: str | Path, frames: pd.DataFrame | None = None) -> pd.DataFrame:
+def write_tables(run_dir: str | Path, frames: pd.DataFrame | None = None,
+                 summary: Mapping[str, Any] | None = None) -> pd.DataFrame:
     """Write ``joint_errors.csv`` (Table 1) of a run directory, atomically; return the table.
 
-    The run's tables without its figures: what golden outputs and batch runs keep.
+    The run's tables without its figures: what golden outputs and batch runs keep. Without
+    ``frames`` both they and ``summary`` (whose ``joint_roles`` order the table) are read from
+    the folder.
     """
     run_dir = Path(run_dir)
     if frames is None:
-        frames = read_run(run_dir)[0]
-    joint_errors = joint_error_table(frames)
+        frames, summary = read_run(run_dir)
+    joint_errors = joint_error_table(frames, run_roles(summary))
     write_atomic(run_dir / JOINT_ERRORS_FILE,
                  lambda tmp: joint_errors.to_csv(tmp, index=False, na_rep=""))
     return joint_errors
@@ -974,9 +1033,10 @@ def write_report(run_dir: str | Path, robot=None, *, rerun: bool = False,
 
         require_rerun()
     frames, summary = read_run(run_dir)
-    joint_errors = write_tables(run_dir, frames)
-    plot_trajectories(frames, "left", run_dir / "trajectories_left.png")
-    plot_trajectories(frames, "right", run_dir / "trajectories_right.png")
+    joint_errors = write_tables(run_dir, frames, summary)
+    roles = run_roles(summary)
+    plot_trajectories(frames, "left", run_dir / "trajectories_left.png", roles)
+    plot_trajectories(frames, "right", run_dir / "trajectories_right.png", roles)
     plot_similarity(frames, run_dir / "similarity.png")
     plot_similarity_links(frames, run_dir / "similarity_links.png")
 

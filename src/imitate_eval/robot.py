@@ -21,14 +21,12 @@ robot ``Robot.canonical`` says which of its joints plays each part and with whic
 from __future__ import annotations
 
 import contextlib
-import importlib.metadata
-import importlib.resources
 import os
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +35,15 @@ import pinocchio as pin
 from .errors import RobotModelError
 from .mapping import CANONICAL_JOINTS
 from .qp_kernels import integrate_configuration
-
-PRESETS = ("nao", "romeo")
+from .robot_description import (
+    PRESETS,
+    RobotDescription,
+    aldebaran_description,
+    check_roles,
+    preset_description,
+    preset_error,
+    read_description,
+)
 
 _LOCAL_WORLD_ALIGNED = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -76,115 +81,38 @@ _TORSO_CHILD_JOINT = "LShoulderPitch"
 _REQUIRED_CANONICAL = tuple(sorted({j for j in _KEYPOINT_JOINTS.values() if j}
                                    | set(_LINK_JOINTS.values()) | {_TORSO_CHILD_JOINT}))
 
-_SOLE_LINKS = {"left": "l_sole", "right": "r_sole"}
-
 Rectangle = tuple[float, float, float, float]
 
 
-@dataclass(frozen=True)
-class _Preset:
-    """What a preset adds to its URDF: joint correspondence and support rectangles."""
-
-    canonical: dict[str, tuple[str, float, float]] | None = None  # None: identity by name
-    support: dict[str, dict[str, Rectangle]] = field(default_factory=dict)
-
-
-# NAO support rectangles in the sole frame (x toe > 0, y left > 0), facts sheet §3.3:
-# "fsr" = option A, the axis-aligned rectangle inside the four FSRs (Aldebaran FSR page);
-# "sole" = option C, the sole outline (B-Human's measured RobotDimensions).
-_NAO = _Preset(support={
-    "fsr": {"left": (-0.02965, 0.07025, -0.0191, 0.0299),
-            "right": (-0.02965, 0.07025, -0.0299, 0.0191)},
-    "sole": {"left": (-0.050, 0.110, -0.03878, 0.05002),
-             "right": (-0.050, 0.110, -0.05002, 0.03878)},
-})
-
-# Romeo (example-robot-data romeo.urdf, zero posture: arms forward, legs straight, like NAO).
-# Its joints named after the motion they make in the arm's own frame differ from NAO's names:
-# Romeo's ShoulderYaw (about z) is NAO's ShoulderRoll, its ElbowRoll (about the upper-arm x axis)
-# is NAO's ElbowYaw, its ElbowYaw (about z) is NAO's ElbowRoll, its WristRoll (about the forearm)
-# is NAO's WristYaw. Every axis points the same way as NAO's at the zero posture and the ranges
-# have NAO's signs (e.g. LElbowYaw -1.57..0 bends like NAO's LElbowRoll), so all signs are +1.
-# Only the shoulder differs: at the zero posture Romeo's ShoulderPitch axis is 26.5 deg and its
-# ShoulderYaw axis 10 deg away from NAO's (tilted URDF origins), so ShoulderPitch = pi/2 points
-# Romeo's upper arm about 11 deg off straight down: the arm correspondence is approximate.
-# Romeo's HipYaw is a pure yaw with no NAO counterpart (NAO's HipYawPitch turns about a 45 deg
-# axis), so LHipYawPitch is not mapped; Romeo's TrunkYaw, HeadPitch, HeadRoll, WristYaw and
-# WristPitch have no NAO counterpart either and stay where the caller puts them.
-# The head: NAO's HeadPitch sits at the neck, like Romeo's NeckPitch, hence that choice.
-_ROMEO_CANONICAL = {
-    "HeadYaw": ("NeckYaw", 1.0, 0.0), "HeadPitch": ("NeckPitch", 1.0, 0.0),
-    **{f"{s}{c}": (f"{s}{r}", 1.0, 0.0) for s in "LR" for c, r in (
-        ("ShoulderPitch", "ShoulderPitch"), ("ShoulderRoll", "ShoulderYaw"),
-        ("ElbowYaw", "ElbowRoll"), ("ElbowRoll", "ElbowYaw"), ("WristYaw", "WristRoll"),
-        ("Hand", "Hand"), ("HipRoll", "HipRoll"), ("HipPitch", "HipPitch"),
-        ("KneePitch", "KneePitch"), ("AnklePitch", "AnklePitch"),
-        ("AnkleRoll", "AnkleRoll"))},
-}
-# Romeo's sole: the bounding box of the collision-mesh vertices (LAnkleRoll.dae) lying within
-# 2 mm of the sole plane, in the sole frame (which is 0.0684 m straight below the ankle).
-# Romeo's URDF has only four FSR frames per foot (two at the toe, one at the heel centre, one in
-# the middle), which outline no usable rectangle; "fsr" is therefore this sole rectangle shrunk
-# by 10 mm on every side (a documented guess).
-_ROMEO = _Preset(canonical=_ROMEO_CANONICAL, support={
-    "sole": {"left": (-0.0735, 0.1172, -0.0488, 0.0618),
-             "right": (-0.0735, 0.1172, -0.0618, 0.0488)},
-    "fsr": {"left": (-0.0635, 0.1072, -0.0388, 0.0518),
-            "right": (-0.0635, 0.1072, -0.0518, 0.0388)},
-})
-
-
-def _preset_error(what: str) -> RobotModelError:
-    return RobotModelError(f"{what}; --robot takes a preset ({', '.join(PRESETS)}) or the path "
-                           f"of a URDF file whose joints use Aldebaran names")
-
-
-def _nao_urdf() -> tuple[Path, str]:
-    resource = importlib.resources.files("imitate_eval.robots") / "nao_h25_v5.urdf"
-    return Path(str(resource)), resource.read_text(encoding="utf-8")
-
-
-def _romeo_urdf() -> tuple[Path, str]:
-    suffix = "romeo_description/urdf/romeo.urdf"
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError:
-        raise RobotModelError("robot preset 'romeo' needs the example-robot-data package "
-                              "(pip install example-robot-data)") from None
-    for entry in dist.files or ():
-        if str(entry).replace("\\", "/").endswith(suffix):
-            path = Path(str(dist.locate_file(entry)))
-            try:
-                return path, path.read_text(encoding="utf-8")
-            except OSError as exc:
-                raise RobotModelError(f"cannot read the Romeo URDF: {exc}", path=path) from None
-    raise RobotModelError(f"example-robot-data {dist.version} has no {suffix}")
-
-
 def load_robot(name_or_path: str | Path) -> Robot:
-    """The robot of a preset name ("nao", "romeo") or of a URDF file.
+    """The robot of a preset name (:data:`PRESETS`), a robot description file (``.toml``) or a
+    URDF file.
 
-    A URDF must name its joints as Aldebaran does (the canonical names of
-    :data:`CANONICAL_JOINTS` that it has are mapped one to one) and have ``l_sole`` and
-    ``r_sole`` links; see ``docs/robots.md``. Raises :class:`RobotModelError` if the name is not
-    a preset and not a readable URDF, or if the URDF lacks what the pipeline needs.
+    A preset or a description names its URDF and says which joint plays each role
+    (:mod:`imitate_eval.robot_description`, ``docs/robots.md``). A bare URDF must name its joints
+    as Aldebaran does (each joint named after a role plays it) and have ``l_sole`` and ``r_sole``
+    links. Raises :class:`RobotModelError` if the name is not a preset and not a readable file,
+    or if the robot lacks what the pipeline needs (naming what is missing).
     """
     text = str(name_or_path)
     key = text.strip().lower()
     if not isinstance(name_or_path, Path) and key in PRESETS:
-        if key == "nao":
-            path, xml = _nao_urdf()
-            return Robot("nao", path, xml, _NAO)
-        path, xml = _romeo_urdf()
-        return Robot("romeo", path, xml, _ROMEO)
+        return Robot(preset_description(key))
     path = Path(name_or_path)
     if not path.is_file():
-        raise _preset_error(f"unknown robot {text!r} (not a preset and no such file)")
+        raise preset_error(f"unknown robot {text!r} (not a preset and no such file)")
+    if path.suffix.lower() == ".toml":
+        return Robot(read_description(path))
+    xml = _read_text(path)
+    facts = _read_urdf_facts(xml, path)
+    return Robot(aldebaran_description(path, set(facts.parent_link)), xml)
+
+
+def _read_text(path: Path) -> str:
     try:
-        xml = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotModelError(f"cannot read the URDF: {exc}", path=path) from None
-    return Robot(path.stem, path, xml, _Preset())
 
 
 def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
@@ -208,6 +136,7 @@ class _UrdfFacts:
     parent_link: dict[str, str]                  # joint -> parent link
     child_link: dict[str, str]                   # joint -> child link
     sole_boxes: dict[str, Rectangle]             # sole link -> (x_min, x_max, y_min, y_max)
+    links: tuple[str, ...] = ()                  # every link, in file order
 
 
 class _CapturedText:
@@ -236,7 +165,8 @@ def _captured_stderr():
             captured.data = sink.read()
 
 
-def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
+def _read_urdf_facts(xml: str, path: Path, sole_links: tuple[str, ...] = ("l_sole", "r_sole")
+                     ) -> _UrdfFacts:
     try:
         root = ET.fromstring(xml)
     except ET.ParseError as exc:
@@ -259,7 +189,7 @@ def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
                                float(tag.get("offset", "0")))
         sole_boxes = {}
         for link in root.iter("link"):
-            if link.get("name") not in _SOLE_LINKS.values():
+            if link.get("name") not in sole_links:
                 continue
             corners = []
             for collision in link.iter("collision"):
@@ -279,7 +209,33 @@ def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
                                                 float(pts[:, 1].min()), float(pts[:, 1].max()))
     except (ValueError, TypeError) as exc:
         raise RobotModelError(f"malformed URDF value: {exc}", path=path) from None
-    return _UrdfFacts(mimic, parent_link, child_link, sole_boxes)
+    links = tuple(link.get("name") for link in root.iter("link") if link.get("name"))
+    return _UrdfFacts(mimic, parent_link, child_link, sole_boxes, links)
+
+
+def _with_sole_frames(xml: str, description: RobotDescription, facts: _UrdfFacts,
+                      path: Path) -> str:
+    """The URDF text with a fixed link for every sole the description places below a link
+    (``[soles] left = { link = ..., xyz = [...] }``), so that each sole is a link of its own."""
+    added = [(spec.frame, spec.link, spec.xyz) for spec in description.soles.values()
+             if spec.xyz is not None]
+    if not added:
+        return xml
+    root = ET.fromstring(xml)
+    for frame, link, xyz in added:
+        if link not in facts.links:
+            raise RobotModelError(f"[soles]: the URDF has no link {link!r} to put the sole "
+                                  f"frame {frame} under", path=description.source or path)
+        if frame in facts.links:
+            raise RobotModelError(f"[soles]: the URDF already has a link {frame!r}; name the "
+                                  f"sole frame otherwise (name = ...)",
+                                  path=description.source or path)
+        ET.SubElement(root, "link", {"name": frame})
+        joint = ET.SubElement(root, "joint", {"name": f"{frame}_fixed", "type": "fixed"})
+        ET.SubElement(joint, "parent", {"link": link})
+        ET.SubElement(joint, "child", {"link": frame})
+        ET.SubElement(joint, "origin", {"xyz": " ".join(repr(v) for v in xyz), "rpy": "0 0 0"})
+    return ET.tostring(root, encoding="unicode")
 
 
 class Robot:
@@ -296,10 +252,15 @@ class Robot:
     :meth:`update` computes everything for one configuration; the getters read that cache.
     """
 
-    def __init__(self, name: str, urdf_path: Path, xml: str, preset: _Preset) -> None:
-        self.name = name
-        self.urdf_path = Path(urdf_path)
-        facts = _read_urdf_facts(xml, self.urdf_path)
+    def __init__(self, description: RobotDescription, xml: str | None = None) -> None:
+        self.description = description
+        self.name = description.name
+        self.urdf_path = Path(description.urdf_path)
+        if xml is None:
+            xml = _read_text(self.urdf_path)
+        sole_links = tuple(spec.frame for spec in description.soles.values())
+        facts = _read_urdf_facts(xml, self.urdf_path, sole_links)
+        xml = _with_sole_frames(xml, description, facts, self.urdf_path)
         with _captured_stderr() as parser_messages:
             try:
                 model = pin.buildModelFromXML(xml, pin.JointModelFreeFlyer())
@@ -315,7 +276,7 @@ class Robot:
             raise RobotModelError(f"Pinocchio cannot build the URDF: {message}",
                                   path=self.urdf_path)
         self._build_coordinates(model, facts)
-        self._build_canonical(preset)
+        self._build_canonical(description)
         self._add_pipeline_frames(model, facts)
         self.model = model
         self._data = model.createData()
@@ -323,7 +284,7 @@ class Robot:
         self._frame_ids: dict[str, int] = {}
         self._jacobian_rows: dict[int, np.ndarray] = {}
         self._frame_id_tuples: dict[tuple[str, ...], tuple[int, ...]] = {}
-        self._build_support(preset)
+        self._build_support(description)
         self.update(self.configuration(self.initial_joint_angles()))
 
     # ----------------------------------------------------------------------------- building
@@ -385,15 +346,20 @@ class Robot:
             raise self._fail(f"joint {independent[bad[0]]}: lower limit above upper limit")
         self._sole_boxes = facts.sole_boxes
 
-    def _build_canonical(self, preset: _Preset) -> None:
-        if preset.canonical is None:
-            canonical = {c: (c, 1.0, 0.0) for c in CANONICAL_JOINTS if c in self.joint_index}
-        else:
-            canonical = dict(preset.canonical)
-        for c, (joint, _, _) in canonical.items():
+    def _build_canonical(self, description: RobotDescription) -> None:
+        source = description.source or self.urdf_path
+        for role, joint in description.roles.items():
             if joint not in self.joint_index:
-                raise self._fail(f"canonical joint {c} maps to {joint!r}, which is not an "
-                                 f"independent joint of the model")
+                what = ("a mimic joint" if joint in self.mimic else "not a joint of the URDF")
+                raise RobotModelError(f"[roles] {role} = {joint!r}: {what} (roles need "
+                                      f"independent revolute joints)", path=source)
+        check_roles(description.roles, source, described=description.source is not None)
+        #: role -> robot joint, every role the description gives.
+        self.roles = dict(description.roles)
+        #: robot joint -> role.
+        self.joint_roles = description.joint_roles()
+        canonical = {c: (description.roles[c], 1.0, 0.0) for c in CANONICAL_JOINTS
+                     if c in description.roles}
         missing = [c for c in _REQUIRED_CANONICAL if c not in canonical]
         if missing:
             raise self._fail(f"the URDF lacks the joints {', '.join(missing)} (Aldebaran names "
@@ -405,10 +371,12 @@ class Robot:
 
     def _add_pipeline_frames(self, model: pin.Model, facts: _UrdfFacts) -> None:
         """Add the keypoint and link frames; all are fixed to existing joints."""
-        for side, link in _SOLE_LINKS.items():
+        self.sole_frames = {side: spec.frame for side, spec in self.description.soles.items()}
+        for side, link in self.sole_frames.items():
             if not model.existFrame(link, pin.FrameType.BODY):
-                raise self._fail(f"the URDF has no {link} link (the {side} sole frame)")
-        self.sole_frames = dict(_SOLE_LINKS)
+                raise RobotModelError(f"the URDF has no {link} link (the {side} sole frame; "
+                                      f"[soles] in the description)",
+                                      path=self.description.source or self.urdf_path)
         data = model.createData()
         q0 = self._expand(self.configuration(self._canonical_zero))
         pin.framesForwardKinematics(model, data, q0)
@@ -442,7 +410,7 @@ class Robot:
             joint = _KEYPOINT_JOINTS[kp]
             if joint is None:
                 side = "left" if kp[0] == "L" else "right"
-                keypoint_ids.append(body_frame(_SOLE_LINKS[side]))
+                keypoint_ids.append(body_frame(self.sole_frames[side]))
                 continue
             jid = model.getJointId(self.canonical[joint][0])
             offset = np.zeros(3)
@@ -457,7 +425,7 @@ class Robot:
         self._keypoint_ids = tuple(keypoint_ids)
         self._link_frame_ids = tuple(link_frame_ids[k] for k in LINK_NAMES)
 
-    def _build_support(self, preset: _Preset) -> None:
+    def _build_support(self, description: RobotDescription) -> None:
         """Support rectangles per polygon kind and side, in the sole frame."""
         model, data = self.model, self._batch_data
         support: dict[str, dict[str, Rectangle]] = {"fsr": {}, "sole": {}}
@@ -477,7 +445,7 @@ class Robot:
                                         float(xy[:, 1].min()), float(xy[:, 1].max()))
             if link in self._sole_boxes:
                 support["sole"][side] = self._sole_boxes[link]
-        for kind, sides in preset.support.items():
+        for kind, sides in description.support.items():
             support[kind].update(sides)
         for side in self.sole_frames:
             have = [k for k in ("fsr", "sole") if side in support[k]]
