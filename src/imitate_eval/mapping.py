@@ -224,8 +224,8 @@ class AngleSet:
         return (self.weight > 0.0) & (self.weight < 1.0)
 
     def angle(self, name: str) -> np.ndarray:
-        """``(n,)`` radians of one canonical joint."""
-        return self.angles_rad[:, CANONICAL_INDEX[name]]
+        """``(n,)`` radians of one canonical joint (or role)."""
+        return self.angles_rad[:, self.joint_names.index(name)]
 
 
 @dataclass(frozen=True)
@@ -342,7 +342,7 @@ def _initial_angles() -> np.ndarray:
 def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
                   torso: str = "segmented", usable: np.ndarray | None = None,
                   rules: AngleRules | None = None,
-                  time_s: np.ndarray | None = None) -> AngleSet:
+                  time_s: np.ndarray | None = None, robot: Any = None) -> AngleSet:
     """GA-LVVJ angles of every frame (the geometric core of the mapping).
 
     Args:
@@ -358,6 +358,9 @@ def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
         rules: the conditioning and torso rules (default :class:`AngleRules`);
             :data:`PER_FRAME_RULES` gives the paper's per-frame formulas.
         time_s: ``(n,)`` frame times (default 30 frames per second), for the torso template.
+        robot: a robot with a structure (``limbs.RobotStructure``): the angles on its own axes,
+            one per role (``robot_description.ROLES``), its link frames; default NAO's
+            canonical angles below.
 
     Returns:
         :class:`AngleSet` over :data:`CANONICAL_JOINTS`: shoulders, elbows, hips, knees from the
@@ -383,13 +386,31 @@ def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
         points_m = np.where(np.asarray(usable, dtype=bool)[..., None], points_m, np.nan)
     times = (np.arange(n) / 30.0 if time_s is None
              else np.ascontiguousarray(time_s, dtype=np.float64))
+    structure = getattr(robot, "structure", None)
+    names = CANONICAL_JOINTS
+    if structure is not None:
+        from . import limb_kernels
+        from .robot_description import ROLES
+
+        names = ROLES
+        angles, weights = np.empty((n, len(names))), np.empty((n, len(names)))
+        frames = np.empty((n, kernels.N_FRAMES, 3, 3))
+        limb_kernels.robot_batch(
+            np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso], rules.params(),
+            np.ascontiguousarray(structure.spec),
+            limb_kernels.robot_initial_state(structure.initial_roles,
+                                             structure.initial_bend_axes),
+            angles, weights, frames)
+        return AngleSet(joint_names=names, angles_rad=angles, degenerate=weights == 0,
+                        frames={key: frames[:, k] for k, key in enumerate(_FRAME_KEYS)},
+                        weight=weights)
     angles = np.empty((n, kernels.N_CANONICAL))
     weights = np.empty((n, kernels.N_CANONICAL))
     frames = np.empty((n, kernels.N_FRAMES, 3, 3))
     kernels.galvvj_batch(np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso],
                          rules.params(), kernels.initial_state(_initial_angles()), angles,
                          weights, frames)
-    return AngleSet(joint_names=CANONICAL_JOINTS, angles_rad=angles, degenerate=weights == 0,
+    return AngleSet(joint_names=names, angles_rad=angles, degenerate=weights == 0,
                     frames={key: frames[:, k] for k, key in enumerate(_FRAME_KEYS)},
                     weight=weights)
 
@@ -482,9 +503,18 @@ class _RobotSide:
     max_jump: float
     turn_rad: float
     initial_targets: np.ndarray
+    #: The angle slots the step writes: NAO's canonical joints, or (on a robot with a
+    #: structure, ``limbs.RobotStructure``) every role, decided on the robot's own axes.
+    slot_names: tuple[str, ...] = CANONICAL_JOINTS
+    points_table: Mapping[str, tuple[str, ...]] | None = None
+    decided: tuple[str, ...] = GALVVJ_JOINTS
+    spec: np.ndarray | None = None
+    initial_state: np.ndarray | None = None
 
     @classmethod
     def build(cls, robot: Any, config: Config, torso: str) -> _RobotSide:
+        if getattr(robot, "structure", None) is not None:
+            return cls._on_robot_axes(robot, config, torso)
         columns = _robot_columns(robot)
         names = [CANONICAL_JOINTS[c[0]] for c in columns]
         continuity = config.mapping.temporal_filter != "none"   # "none": per-frame formulas
@@ -513,6 +543,65 @@ class _RobotSide:
             turn_rad=config.mapping.jump_turn_rad,
             initial_targets=np.array([INITIAL_POSTURE_RAD[name] for name in names]) * sign
             + offset)
+
+    @classmethod
+    def _on_robot_axes(cls, robot: Any, config: Config, torso: str) -> _RobotSide:
+        """The generic GA-LVVJ of :mod:`imitate_eval.limb_kernels`: a column per role the robot
+        has, in role order, already in the robot's own angles (NAO's convention for the head,
+        which face tracking gives; the column's sign turns it into the robot's)."""
+        from . import limb_kernels
+        from .limbs import decided_roles, role_links, role_points
+        from .robot_description import ROLE_INDEX, ROLES
+
+        structure = robot.structure
+        roles = [role for role in ROLES if role in robot.roles]
+        head_sign = dict(zip(HEAD_JOINTS, structure.head_signs, strict=True))
+        index = {j: k for k, j in enumerate(robot.joint_names)}
+        joints = [robot.roles[role] for role in roles]
+        continuity = config.mapping.temporal_filter != "none"
+        links_table = role_links(structure, set(roles), torso)
+        links = sorted({link for table in links_table.values() for link in table})
+        link_index = {link: i for i, link in enumerate(links)}
+        width = max([len(v) for v in links_table.values()] + [1])
+        joint_links = np.full((len(ROLES), width), -1, dtype=np.int64)
+        for role, role_table in links_table.items():
+            for k, link in enumerate(role_table):
+                joint_links[ROLE_INDEX[role], k] = link_index[link]
+        canon = np.array([ROLE_INDEX[role] for role in roles], dtype=np.int64)
+        sign = np.array([head_sign.get(role, 1.0) for role in roles])
+        lower = np.asarray(robot.lower_rad, dtype=np.float64)
+        upper = np.asarray(robot.upper_rad, dtype=np.float64)
+        head = [role for role in HEAD_JOINTS if role in robot.roles]
+        return cls(
+            joint_names=tuple(joints), canon=canon, sign=sign, offset=np.zeros(len(roles)),
+            lower=np.array([lower[index[j]] for j in joints]),
+            upper=np.array([upper[index[j]] for j in joints]),
+            kind=np.array([kernels.KIND_HAND if role in HAND_JOINTS else
+                           kernels.KIND_HEAD if role in HEAD_JOINTS else kernels.KIND_ANGLE
+                           for role in roles], dtype=np.int8),
+            periodic=np.array([continuity and role not in HAND_JOINTS for role in roles]),
+            link_a=np.array([JOINT_INDEX[a] for a, _ in links], dtype=np.int64),
+            link_b=np.array([JOINT_INDEX[b] for _, b in links], dtype=np.int64),
+            joint_links=joint_links,
+            max_jump=config.mapping.max_jump_rad if continuity else np.inf,
+            turn_rad=config.mapping.jump_turn_rad,
+            initial_targets=structure.initial_roles[canon] * sign,
+            slot_names=ROLES, points_table=role_points(structure, set(roles), torso),
+            decided=tuple(r for r in decided_roles(structure) if r in robot.roles)
+            + tuple(head),
+            spec=np.ascontiguousarray(structure.spec),
+            initial_state=limb_kernels.robot_initial_state(structure.initial_roles,
+                                                           structure.initial_bend_axes))
+
+    @property
+    def on_robot_axes(self) -> bool:
+        return self.spec is not None
+
+    def angle_state(self) -> np.ndarray:
+        """The step's fresh state (previous angles: the initial posture)."""
+        if self.on_robot_axes:
+            return self.initial_state.copy()
+        return kernels.initial_state(_initial_angles())
 
     def target_state(self) -> np.ndarray:
         return kernels.initial_target_state(len(self.link_a), self.initial_targets)
@@ -560,25 +649,34 @@ def map_session(session: Session, robot: Robot, config: Config | None = None, *,
     use_face = session.face_angles_rad is not None
     face = (np.ascontiguousarray(session.face_angles_rad, dtype=np.float64) if use_face
             else np.full((n, 3), np.nan))
-    k = len(CANONICAL_JOINTS)
+    k = len(side.slot_names)
+    slot = {name: i for i, name in enumerate(side.slot_names)}
     angles, weights = np.empty((n, k)), np.empty((n, k))
     frames = np.empty((n, kernels.N_FRAMES, 3, 3))
     columns = len(side.joint_names)
     human, target = np.empty((n, columns)), np.empty((n, columns))
     limited = np.empty((n, columns), dtype=bool)
-    held = np.empty((n, k), dtype=bool)
-    kernels.map_batch(points, np.ascontiguousarray(session.time_s, dtype=np.float64),
-                      _VARIANT_CODE[torso], AngleRules.from_config(config.mapping).params(),
-                      kernels.initial_state(_initial_angles()), face,
-                      np.ascontiguousarray(session.hand_state, dtype=np.int8), use_face,
-                      *side.args(), side.target_state(), angles, weights, frames, human, target,
-                      limited, held)
+    held = np.zeros((n, k), dtype=bool)    # the step holds hands and head; the rest stay False
+    times = np.ascontiguousarray(session.time_s, dtype=np.float64)
+    params = AngleRules.from_config(config.mapping).params()
+    hands = np.ascontiguousarray(session.hand_state, dtype=np.int8)
+    if side.on_robot_axes:
+        from . import limb_kernels
+
+        limb_kernels.robot_map_batch(points, times, _VARIANT_CODE[torso], params, side.spec,
+                                     side.angle_state(), face, hands, use_face, *side.args(),
+                                     side.target_state(), angles, weights, frames, human,
+                                     target, limited, held)
+    else:
+        kernels.map_batch(points, times, _VARIANT_CODE[torso], params, side.angle_state(),
+                          face, hands, use_face, *side.args(), side.target_state(), angles,
+                          weights, frames, human, target, limited, held)
     elapsed = time.perf_counter() - started
 
     held |= weights == 0
     ill = (weights > 0) & (weights < 1)
-    head = [CANONICAL_INDEX[j] for j in HEAD_JOINTS]
-    needed = {name: list(points_) for name, points_ in JOINT_POINTS[torso].items()}
+    table = JOINT_POINTS[torso] if side.points_table is None else side.points_table
+    needed = {name: list(points_) for name, points_ in table.items()}
     if use_face:
         for name in HEAD_JOINTS:
             needed[name] = []
@@ -588,10 +686,12 @@ def map_session(session: Session, robot: Robot, config: Config | None = None, *,
     for name, points_ in needed.items():
         if points_:
             idx = [JOINT_INDEX[point] for point in points_]
-            missing[:, CANONICAL_INDEX[name]] = ~usable[:, idx].all(axis=1)
-            inferred[:, CANONICAL_INDEX[name]] = used_inferred[:, idx].any(axis=1)
-    decided = [CANONICAL_INDEX[j] for j in GALVVJ_JOINTS]
-    decided += head if use_face else [CANONICAL_INDEX["HeadPitch"]]
+            missing[:, slot[name]] = ~usable[:, idx].all(axis=1)
+            inferred[:, slot[name]] = used_inferred[:, idx].any(axis=1)
+    decided = [slot[j] for j in side.decided if j not in HEAD_JOINTS]
+    decided += ([slot[j] for j in HEAD_JOINTS if j in side.decided or not side.on_robot_axes]
+                if use_face else [slot["HeadPitch"]]
+                if "HeadPitch" in side.decided or not side.on_robot_axes else [])
     valid = ~(missing[:, decided] | held[:, decided]).any(axis=1)
     canon = side.canon
     return MappingResult(
@@ -645,8 +745,17 @@ class FrameMapper:
     def reset(self) -> None:
         """Forget every earlier frame (a new demonstrator, a new session)."""
         side = self._side
+        if side.on_robot_axes:
+            from . import limb_kernels
+
+            self._step = limb_kernels.robot_frame_step
+            self._floats, self._ints = limb_kernels.pack_robot_context(
+                self._variant, self._params, side.spec, side.angle_state(), *side.args(),
+                side.target_state())
+            return
+        self._step = kernels.frame_step
         self._floats, self._ints = kernels.pack_frame_context(
-            self._variant, self._params, kernels.initial_state(_initial_angles()), *side.args(),
+            self._variant, self._params, side.angle_state(), *side.args(),
             side.target_state())
 
     def map_frame(self, points_m: np.ndarray, time_s: float, *,
@@ -679,6 +788,6 @@ class FrameMapper:
         else:
             face, use_face = face_angles_rad, True
         hands = self._unknown_hands if hand_state is None else hand_state
-        return kernels.frame_step(points, time_s, face, hands, use_face, self._floats,
-                                  self._ints, np.empty(len(self._side.joint_names)))
+        return self._step(points, time_s, face, hands, use_face, self._floats, self._ints,
+                          np.empty(len(self._side.joint_names)))
 

@@ -56,30 +56,12 @@ KEYPOINT_NAMES = ("LShoulder", "LElbow", "LWrist", "RShoulder", "RElbow", "RWris
 LINK_NAMES = ("Torso", "LUpperArm", "LLowerArm", "LThigh", "LTibia",
               "RUpperArm", "RLowerArm", "RThigh", "RTibia", "Head")
 
-#: The Head keypoint sits this far above the HeadPitch joint along the head's z axis (m).
+#: The Head keypoint sits this far above the last head joint along the head's z axis (m).
 HEAD_POINT_ABOVE_HEAD_PITCH_M = 0.08
 
-# Keypoint -> canonical joint whose centre it is (None: the sole frame of that side).
-# NAO's ElbowYaw/ElbowRoll, WristYaw and the three hip joints each share one centre.
-_KEYPOINT_JOINTS = {
-    "LShoulder": "LShoulderPitch", "LElbow": "LElbowRoll", "LWrist": "LWristYaw",
-    "RShoulder": "RShoulderPitch", "RElbow": "RElbowRoll", "RWrist": "RWristYaw",
-    "LHip": "LHipPitch", "LKnee": "LKneePitch", "LAnkle": "LAnklePitch",
-    "RHip": "RHipPitch", "RKnee": "RKneePitch", "RAnkle": "RAnklePitch",
-    "Neck": "HeadYaw", "Head": "HeadPitch", "LSole": None, "RSole": None,
-}
-
-# Link -> the canonical joint that moves it (the link is that joint's child). The torso is the
-# parent link of the shoulders.
-_LINK_JOINTS = {
-    "LUpperArm": "LShoulderRoll", "LLowerArm": "LElbowRoll", "LThigh": "LHipPitch",
-    "LTibia": "LKneePitch", "RUpperArm": "RShoulderRoll", "RLowerArm": "RElbowRoll",
-    "RThigh": "RHipPitch", "RTibia": "RKneePitch", "Head": "HeadPitch",
-}
-_TORSO_CHILD_JOINT = "LShoulderPitch"
-
-_REQUIRED_CANONICAL = tuple(sorted({j for j in _KEYPOINT_JOINTS.values() if j}
-                                   | set(_LINK_JOINTS.values()) | {_TORSO_CHILD_JOINT}))
+#: Link frames used only as the mother frame of others (the LLF's): the thighs' (the pelvis,
+#: which a waist turns apart from the torso).
+MOTHER_LINK_NAMES = ("Pelvis",)
 
 Rectangle = tuple[float, float, float, float]
 
@@ -113,6 +95,14 @@ def _read_text(path: Path) -> str:
         return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotModelError(f"cannot read the URDF: {exc}", path=path) from None
+
+
+def _ancestors(model: pin.Model, joint: str) -> list[int]:
+    out, j = [], model.getJointId(joint)
+    while j > 0:
+        out.append(j)
+        j = model.parents[j]
+    return out
 
 
 def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
@@ -277,6 +267,7 @@ class Robot:
                                   path=self.urdf_path)
         self._build_coordinates(model, facts)
         self._build_canonical(description)
+        self._build_structure(model)
         self._add_pipeline_frames(model, facts)
         self.model = model
         self._data = model.createData()
@@ -360,14 +351,28 @@ class Robot:
         self.joint_roles = description.joint_roles()
         canonical = {c: (description.roles[c], 1.0, 0.0) for c in CANONICAL_JOINTS
                      if c in description.roles}
-        missing = [c for c in _REQUIRED_CANONICAL if c not in canonical]
-        if missing:
-            raise self._fail(f"the URDF lacks the joints {', '.join(missing)} (Aldebaran names "
-                             f"are required for the keypoints and link frames)")
         self.canonical = canonical
         self._canonical_zero = np.zeros(self.n_joints)
         for joint, _, offset in canonical.values():
             self._canonical_zero[self.joint_index[joint]] = offset
+
+    def _build_structure(self, model: pin.Model) -> None:
+        """The limbs' chains, axes and link directions (:func:`imitate_eval.limbs.analyse`)."""
+        from .limbs import analyse
+        from .robot_description import ROLE_INDEX
+
+        limits = {j: (float(lo), float(hi)) for j, lo, hi in zip(
+            self.joint_names, self.lower_rad, self.upper_rad, strict=True)}
+        self.structure = analyse(model, self._expand(self.configuration(self._canonical_zero)),
+                                 self.roles, limits, self.description.source or self.urdf_path)
+        #: Link name -> the link's direction in its own frame (the similarity's link vector).
+        self.link_axes = dict(self.structure.link_axes)
+        initial = self._canonical_zero.copy()
+        signs = dict(zip(("HeadYaw", "HeadPitch"), self.structure.head_signs, strict=True))
+        for role, joint in self.roles.items():
+            initial[self.joint_index[joint]] = (self.structure.initial_roles[ROLE_INDEX[role]]
+                                                * signs.get(role, 1.0))
+        self._initial_angles = initial
 
     def _add_pipeline_frames(self, model: pin.Model, facts: _UrdfFacts) -> None:
         """Add the keypoint and link frames; all are fixed to existing joints."""
@@ -380,50 +385,73 @@ class Robot:
         data = model.createData()
         q0 = self._expand(self.configuration(self._canonical_zero))
         pin.framesForwardKinematics(model, data, q0)
+        structure = self.structure
 
         def body_frame(link: str) -> int:
             if link is None or not model.existFrame(link, pin.FrameType.BODY):
                 raise self._fail(f"link {link!r} has no frame in the model")
             return model.getFrameId(link, pin.FrameType.BODY)
 
-        torso_link = facts.parent_link[self.canonical[_TORSO_CHILD_JOINT][0]]
-        R_torso = data.oMf[body_frame(torso_link)].rotation.copy()
-        links = {"Torso": torso_link}
-        links.update({k: facts.child_link[self.canonical[c][0]] for k, c in _LINK_JOINTS.items()})
-
+        # Every link frame is parallel to the body frame (x forward, y left, z up) at the zero
+        # posture, as NAO's own link frames are to its torso.
+        R_body = structure.body_rotation
         self.link_frames = {}
         link_frame_ids = {}
-        for link_name in LINK_NAMES:
-            fid = body_frame(links[link_name])
+        for link_name in LINK_NAMES + MOTHER_LINK_NAMES:
+            joint = self.roles[structure.link_roles[link_name]]
+            parent = structure.link_is_parent.get(link_name, False)
+            fid = body_frame((facts.parent_link if parent else facts.child_link)[joint])
             body = model.frames[fid]
-            # Rotate so that the frame is parallel to the torso at the canonical zero posture.
-            R_fix = data.oMf[fid].rotation.T @ R_torso
+            R_fix = data.oMf[fid].rotation.T @ R_body
             placement = body.placement * pin.SE3(R_fix, np.zeros(3))
             frame_name = f"link_{link_name}"
             link_frame_ids[link_name] = model.addFrame(
                 pin.Frame(frame_name, body.parentJoint, fid, placement, pin.FrameType.OP_FRAME))
-            self.link_frames[link_name] = frame_name
+            if link_name in LINK_NAMES:
+                self.link_frames[link_name] = frame_name
+
+        def at_joint(name: str, joint: str, offset: np.ndarray) -> int:
+            jid = model.getJointId(joint)
+            return model.addFrame(pin.Frame(
+                f"keypoint_{name}", jid, model.getFrameId(joint, pin.FrameType.JOINT),
+                pin.SE3(np.eye(3), offset), pin.FrameType.OP_FRAME))
 
         self.keypoint_names = KEYPOINT_NAMES
-        keypoint_ids = []
-        for kp in KEYPOINT_NAMES:
-            joint = _KEYPOINT_JOINTS[kp]
-            if joint is None:
-                side = "left" if kp[0] == "L" else "right"
-                keypoint_ids.append(body_frame(self.sole_frames[side]))
-                continue
-            jid = model.getJointId(self.canonical[joint][0])
-            offset = np.zeros(3)
-            if kp == "Head":
-                head = model.frames[link_frame_ids["Head"]]
-                offset = head.placement.rotation @ np.array(
-                    [0.0, 0.0, HEAD_POINT_ABOVE_HEAD_PITCH_M])
-            joint_frame = model.getFrameId(self.canonical[joint][0], pin.FrameType.JOINT)
-            keypoint_ids.append(model.addFrame(pin.Frame(
-                f"keypoint_{kp}", jid, joint_frame, pin.SE3(np.eye(3), offset),
-                pin.FrameType.OP_FRAME)))
-        self._keypoint_ids = tuple(keypoint_ids)
+        keypoint_ids = {}
+        for limb in structure.limbs:
+            ends = ("Shoulder", "Elbow", "Wrist") if limb.kind == "arm" else ("Hip", "Knee",
+                                                                              "Ankle")
+            joints = (self.roles[limb.pair[1]], self.roles[limb.bend], limb.distal_joint)
+            for end, joint in zip(ends, joints, strict=True):
+                keypoint_ids[f"{limb.side}{end}"] = at_joint(f"{limb.side}{end}", joint,
+                                                             np.zeros(3))
+        for side in ("left", "right"):
+            keypoint_ids[f"{side[0].upper()}Sole"] = body_frame(self.sole_frames[side])
+        above = np.array([0.0, 0.0, HEAD_POINT_ABOVE_HEAD_PITCH_M])
+        head_joints = [self.roles[r] for r in structure.head if r is not None]
+        head = model.frames[link_frame_ids["Head"]]
+        if head_joints:
+            neck_joint = min(head_joints, key=lambda j: len(_ancestors(model, j)))
+            keypoint_ids["Neck"] = at_joint("Neck", neck_joint, np.zeros(3))
+            last = self.roles[structure.link_roles["Head"]]
+            keypoint_ids["Head"] = at_joint("Head", last, head.placement.rotation @ above)
+        else:
+            # A fixed head: the neck between the shoulders, on the torso.
+            torso = model.frames[link_frame_ids["Torso"]]
+            jid = torso.parentJoint
+            oMj = data.oMi[jid]
+            left, right = (data.oMi[model.getJointId(self.roles[f"{s}ShoulderRoll"])].translation
+                           for s in "LR")
+            shoulders = 0.5 * (left + right)
+            neck = oMj.inverse() * pin.SE3(np.eye(3), shoulders)
+            for name, offset in (("Neck", np.zeros(3)), ("Head", R_body @ above)):
+                keypoint_ids[name] = model.addFrame(pin.Frame(
+                    f"keypoint_{name}", jid, torso.parentFrame,
+                    pin.SE3(np.eye(3), neck.translation + oMj.rotation.T @ offset),
+                    pin.FrameType.OP_FRAME))
+        self._keypoint_ids = tuple(keypoint_ids[k] for k in KEYPOINT_NAMES)
         self._link_frame_ids = tuple(link_frame_ids[k] for k in LINK_NAMES)
+        self._mother_frame_ids = tuple(link_frame_ids[k] for k in MOTHER_LINK_NAMES)
 
     def _build_support(self, description: RobotDescription) -> None:
         """Support rectangles per polygon kind and side, in the sole frame."""
@@ -486,16 +514,12 @@ class Robot:
         return q
 
     def initial_joint_angles(self) -> np.ndarray:
-        """The paper's initial posture (Section 3.2): ShoulderPitch = pi/2, everything else 0.
-
-        In canonical angles, mapped to this robot, then clipped into the joint limits (NAO's
-        elbow roll cannot be 0: it stops at +-0.0349 rad). Shape (n_joints,), rad.
+        """The paper's initial posture (Section 3.2): arms and legs pointing down, every twist
+        0 (on NAO: ShoulderPitch = pi/2, everything else 0), in this robot's own angles
+        (:mod:`imitate_eval.limbs`), clipped into the joint limits (NAO's elbow roll cannot be
+        0: it stops at +-0.0349 rad). Shape (n_joints,), rad.
         """
-        values = {c: 0.0 for c in self.canonical}
-        for c in ("LShoulderPitch", "RShoulderPitch"):
-            if c in values:
-                values[c] = np.pi / 2
-        return np.clip(self.canonical_to_joint_angles(values), self.lower_rad, self.upper_rad)
+        return np.clip(self._initial_angles, self.lower_rad, self.upper_rad)
 
     def canonical_to_joint_angles(self, canonical_angles: Mapping[str, float | np.ndarray],
                                   base: np.ndarray | None = None) -> np.ndarray:
@@ -703,10 +727,14 @@ class Robot:
         """(n, nq) configurations -> (n, len(keypoint_names), 3) world keypoints, m."""
         return self._batch(q_batch, self._keypoint_ids, rotations=False)
 
-    def link_rotations_batch(self, q_batch: np.ndarray) -> dict[str, np.ndarray]:
-        """(n, nq) configurations -> link name -> (n, 3, 3) rotation of its frame to the world."""
-        rotations = self._batch(q_batch, self._link_frame_ids, rotations=True)
-        return {link: rotations[:, k] for k, link in enumerate(LINK_NAMES)}
+    def link_rotations_batch(self, q_batch: np.ndarray,
+                             mothers: bool = False) -> dict[str, np.ndarray]:
+        """(n, nq) configurations -> link name (:data:`LINK_NAMES`, with ``mothers`` also
+        :data:`MOTHER_LINK_NAMES`) -> (n, 3, 3) rotation of its frame to the world."""
+        names = LINK_NAMES + (MOTHER_LINK_NAMES if mothers else ())
+        ids = self._link_frame_ids + (self._mother_frame_ids if mothers else ())
+        rotations = self._batch(q_batch, ids, rotations=True)
+        return {link: rotations[:, k] for k, link in enumerate(names)}
 
     def link_rotations_and_sole_poses_batch(
             self, q_batch: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -714,10 +742,12 @@ class Robot:
         pass per configuration (the similarity evaluation needs both): link rotations, then the
         left and right soles' rotations ``(n, 2, 3, 3)`` and origins ``(n, 2, 3)``, world."""
         soles = tuple(self.model.getFrameId(self.sole_frames[side]) for side in ("left", "right"))
-        rotations, origins = self._batch(q_batch, self._link_frame_ids + soles, rotations=True,
-                                         translations=True)
-        n_links = len(LINK_NAMES)
-        links = {link: rotations[:, k] for k, link in enumerate(LINK_NAMES)}
+        rotations, origins = self._batch(
+            q_batch, self._link_frame_ids + self._mother_frame_ids + soles, rotations=True,
+            translations=True)
+        names = LINK_NAMES + MOTHER_LINK_NAMES
+        n_links = len(names)
+        links = {link: rotations[:, k] for k, link in enumerate(names)}
         return links, rotations[:, n_links:], origins[:, n_links:]
 
     # ------------------------------------------------------------------------------- misc

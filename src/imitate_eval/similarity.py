@@ -90,6 +90,10 @@ MOTHER_LINK: dict[str, str] = {
         ("Tibia", f"{s}Thigh"))},
     "Torso": "base", "Head": "Torso",
 }
+#: The robot's: a thigh's mother is the pelvis (the torso's link frame where the robot has no
+#: waist, as NAO; the lower torso's rotation where it has one).
+ROBOT_MOTHER_LINK: dict[str, str] = {
+    **MOTHER_LINK, **{f"{s}Thigh": "Pelvis" for s, _ in _SIDES}}
 
 # A vector shorter than this (two coincident points) has no direction, m.
 _MIN_NORM = 1e-9
@@ -332,9 +336,14 @@ def _base_frame_from_soles(rotations: np.ndarray, origins: np.ndarray
     return R, origin
 
 
-def _robot_vectors(rotations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {link: sign * rotations[link][:, :, axis]
-            for link, (axis, sign) in _ROBOT_LINK_AXIS.items()}
+def _robot_vectors(rotations: Mapping[str, np.ndarray],
+                   axes: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Each link's direction in the world: ``axes`` (``Robot.link_axes``: its direction in its
+    own frame, from the robot's zero posture), default NAO's (arms +x, legs -z)."""
+    if axes is None:
+        return {link: sign * rotations[link][:, :, axis]
+                for link, (axis, sign) in _ROBOT_LINK_AXIS.items()}
+    return {link: np.einsum("nij,j->ni", rotations[link], axes[link]) for link in LINKS}
 
 
 def robot_link_vectors(robot, q_batch: np.ndarray) -> dict[str, np.ndarray]:
@@ -347,12 +356,17 @@ def robot_link_vectors(robot, q_batch: np.ndarray) -> dict[str, np.ndarray]:
     Returns:
         link -> ``(n, 3)`` unit vector in world coordinates.
     """
-    return _robot_vectors(robot.link_rotations_batch(_configurations(robot, q_batch)))
+    return _robot_vectors(robot.link_rotations_batch(_configurations(robot, q_batch)),
+                          getattr(robot, "link_axes", None))
 
 
-def _local(vectors: Mapping[str, np.ndarray], mothers: Mapping[str, np.ndarray]
-           ) -> dict[str, np.ndarray]:
-    return {link: _in_frame(mothers[MOTHER_LINK[link]], vectors[link]) for link in LINKS}
+def _local(vectors: Mapping[str, np.ndarray], mothers: Mapping[str, np.ndarray],
+           mother_of: Mapping[str, str] = MOTHER_LINK) -> dict[str, np.ndarray]:
+    return {link: _in_frame(mothers[mother_of[link]], vectors[link]) for link in LINKS}
+
+
+def _robot_mothers(rotations: Mapping[str, np.ndarray]) -> Mapping[str, str]:
+    return ROBOT_MOTHER_LINK if "Pelvis" in rotations else MOTHER_LINK
 
 
 def robot_local_vectors(robot, q_batch: np.ndarray,
@@ -368,10 +382,11 @@ def robot_local_vectors(robot, q_batch: np.ndarray,
         link -> ``(n, 3)`` unit vector in the mother link's frame.
     """
     q_batch = _configurations(robot, q_batch)
-    rotations = robot.link_rotations_batch(q_batch)
+    rotations = robot.link_rotations_batch(q_batch, mothers=True)
     if base_rotation is None:
         base_rotation = robot_base_frame(robot, q_batch)[0]
-    return _local(_robot_vectors(rotations), {**rotations, "base": base_rotation})
+    return _local(_robot_vectors(rotations, getattr(robot, "link_axes", None)),
+                  {**rotations, "base": base_rotation}, _robot_mothers(rotations))
 
 
 # Human mother link -> key of its frame in ``mapping.galvvj_angles(...).frames``.
@@ -383,17 +398,18 @@ _HUMAN_FRAME_KEY: dict[str, str] = {
 }
 
 
-def _human_mother_frames(points_m: np.ndarray, rules=None) -> dict[str, np.ndarray]:
+def _human_mother_frames(points_m: np.ndarray, rules=None, robot=None) -> dict[str, np.ndarray]:
     """Link -> (n, 3, 3) GA-LVVJ frame of its mother link (all links but the torso), built with
-    the mapping's ``rules`` (:class:`~imitate_eval.mapping.AngleRules`, default its defaults)."""
+    the mapping's ``rules`` (:class:`~imitate_eval.mapping.AngleRules`, default its defaults)
+    on ``robot``'s own axes (default NAO's)."""
     from .mapping import galvvj_angles
 
-    frames = galvvj_angles(points_m, torso="segmented", rules=rules).frames
+    frames = galvvj_angles(points_m, torso="segmented", rules=rules, robot=robot).frames
     return {link: frames[key] for link, key in _HUMAN_FRAME_KEY.items()}
 
 
 def human_local_vectors(points_m: np.ndarray, base_rotation: np.ndarray | None = None,
-                        rules=None) -> dict[str, np.ndarray]:
+                        rules=None, robot=None) -> dict[str, np.ndarray]:
     """Human link vectors each in its mother link's GA-LVVJ frame, for the LLF.
 
     Upper arm in its side's upper-torso frame, lower arm in the upper-arm frame, thigh in its
@@ -406,6 +422,9 @@ def human_local_vectors(points_m: np.ndarray, base_rotation: np.ndarray | None =
         base_rotation: ``(n, 3, 3)`` human base frames (default :func:`human_base_frame`).
         rules: the mapping's :class:`~imitate_eval.mapping.AngleRules` (the child frames follow
             its continued angles).
+        robot: the robot whose axes the mother frames are built on (default NAO's): the upper
+            arm's frame is the upper torso's turned by the robot's two shoulder joints, and so
+            on, as the robot's own link frames are.
 
     Returns:
         link -> ``(n, 3)`` vector in the mother link's frame, m.
@@ -413,7 +432,7 @@ def human_local_vectors(points_m: np.ndarray, base_rotation: np.ndarray | None =
     points_m = _points(points_m)
     if base_rotation is None:
         base_rotation = human_base_frame(points_m)[0]
-    mothers = {**_human_mother_frames(points_m, rules), "Torso": base_rotation}
+    mothers = {**_human_mother_frames(points_m, rules, robot), "Torso": base_rotation}
     vectors = human_link_vectors(points_m)
     return {link: _in_frame(mothers[link], vectors[link]) for link in LINKS}
 
@@ -477,10 +496,12 @@ def evaluate_similarity(robot, q_batch: np.ndarray, points_m: np.ndarray,
     # One forward-kinematics pass for the links and the soles (the base frame's).
     rotations, sole_rotations, sole_origins = robot.link_rotations_and_sole_poses_batch(q_batch)
     R_robot, _ = _base_frame_from_soles(sole_rotations, sole_origins)
-    robot_world = _robot_vectors(rotations)
+    robot_world = _robot_vectors(rotations, getattr(robot, "link_axes", None))
 
     wbf_index, wbf_links = wbf({k: _in_frame(R_human, v) for k, v in human.items()},
                                {k: _in_frame(R_robot, v) for k, v in robot_world.items()})
-    llf_index, llf_links = llf(human_local_vectors(points_m, R_human, rules),
-                               _local(robot_world, {**rotations, "base": R_robot}))
+    on_axes = robot if getattr(robot, "structure", None) is not None else None
+    llf_index, llf_links = llf(human_local_vectors(points_m, R_human, rules, on_axes),
+                               _local(robot_world, {**rotations, "base": R_robot},
+                                      _robot_mothers(rotations)))
     return SimilarityResult(wbf_index, llf_index, wbf_links, llf_links, LINKS)
