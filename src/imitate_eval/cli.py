@@ -492,6 +492,10 @@ def synth_cli(
                                         help="Kinect-like noise on or off.")] = True,
     fmt: Annotated[str, typer.Option("--format", metavar="FORMAT",
                                      help=f"One of {_FORMATS_HELP}.")] = "parquet",
+    robot: Annotated[str, typer.Option(
+        "--robot", metavar="NAME|TOML|URDF",
+        help="Pose the demonstrator by this robot's own joint angles (the truth names its "
+             "joints; docs/robots.md).")] = "nao",
 ) -> None:
     """Write synthetic demonstrator sessions with their true joint angles (true_J columns)."""
     from .atomic import check_output_dir
@@ -509,10 +513,15 @@ def synth_cli(
         problems.append(f"--format: unknown format {fmt!r} (known: {', '.join(SESSION_FORMATS)})")
     if problems:  # checked before anything is written
         raise ImitateEvalError("; ".join(problems))
+    robot_model = None
+    if robot.strip().lower() != "nao":
+        from .robot import load_robot
+
+        robot_model = load_robot(robot)
     check_output_dir(out)
     for name in programs:
         for shape in shapes:
-            result = synthesize(name, shape, seed=seed, noise=noise)
+            result = synthesize(name, shape, seed=seed, noise=noise, robot=robot_model)
             path = write_synthetic(result, out, fmt)
             typer.echo(f"wrote {path} ({result.session.n_frames} frames, "
                        f"{'noisy' if noise else 'noise-free'}, seed {seed})")

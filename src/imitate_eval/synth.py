@@ -206,18 +206,22 @@ class _Torso:
     upper_frame: dict[float, np.ndarray]  # the mapping's LUT / RUT frames (eqs. 2-3)
     lower_frame: dict[float, np.ndarray]  # LLT / RLT (eqs. 15-16)
     head_frame: np.ndarray  # mean of the two upper frames
+    lower: np.ndarray | None = None  # the lower torso's axes (the root rotation)
 
 
 def _torso(shape: BodyShape, root_position_m: np.ndarray, root_rotation: np.ndarray,
-           twist_rad: np.ndarray) -> _Torso:
+           twist_rad: np.ndarray, relative: np.ndarray | None = None) -> _Torso:
     """Place the non-rigid torso: the lower torso at the root, the upper one twisted on it.
 
     ``twist_rad (n, 3)``: the upper torso's yaw about the lower spine, forward lean and side lean
-    (``R_upper = R_lower R_z(yaw) R_y(lean) R_x(side)``), rotating about SpineMid.
+    (``R_upper = R_lower R_z(yaw) R_y(lean) R_x(side)``), rotating about SpineMid;
+    ``relative (n, 3, 3)``, where given, is that rotation itself (a robot's waist).
     """
     lower = root_rotation
     spine_mid = root_position_m + shape.spine_lower_m * lower[:, :, 2]
-    upper = lower @ _rot_z(twist_rad[:, 0]) @ _rot_y(twist_rad[:, 1]) @ _rot_x(twist_rad[:, 2])
+    if relative is None:
+        relative = _rot_z(twist_rad[:, 0]) @ _rot_y(twist_rad[:, 1]) @ _rot_x(twist_rad[:, 2])
+    upper = lower @ relative
     spine_shoulder = spine_mid + shape.spine_upper_m * upper[:, :, 2]
     shoulders, hips, upper_frames, lower_frames = {}, {}, {}, {}
     turn = {}
@@ -235,7 +239,7 @@ def _torso(shape: BodyShape, root_position_m: np.ndarray, root_rotation: np.ndar
             -s * shape.hip_forward_m, shape.hip_half_width_m)))
     head = upper @ _rot_z(np.full(len(upper), 0.5 * (turn[1.0] + turn[-1.0])))
     return _Torso(root_position_m, spine_mid, spine_shoulder, upper, shoulders, hips,
-                  upper_frames, lower_frames, head)
+                  upper_frames, lower_frames, head, lower)
 
 
 def _broadcast_inputs(angles_by_joint: Mapping[str, Any], n: int | None = None
@@ -264,9 +268,32 @@ def standing_root_height_m(shape: BodyShape, reach: float = 0.993) -> float:
     return shape.ankle_height_m + reach * shape.leg_m + shape.hip_drop_m
 
 
-def _pose_world(angles: dict[str, np.ndarray], shape: BodyShape, torso: _Torso,
-                foot_yaw_rad: np.ndarray | None) -> np.ndarray:
-    """``(n, 25, 3)`` world points of a posed skeleton."""
+def _nao_directions(angles: dict[str, np.ndarray], torso: _Torso) -> dict[str, np.ndarray]:
+    """The world directions of the skeleton's segments posed with NAO's joint chains
+    (:func:`_place_points`)."""
+    out = {"Head": _apply(torso.head_frame @ _rot_z(angles["HeadYaw"])
+                          @ _rot_y(angles["HeadPitch"]), (0.0, 0.0, 1.0))}
+    for s, prefix in ((1.0, "L"), (-1.0, "R")):
+        upper_arm = (torso.upper_frame[s] @ _rot_y(angles[f"{prefix}ShoulderPitch"])
+                     @ _rot_z(angles[f"{prefix}ShoulderRoll"]))
+        forearm = (upper_arm @ _rot_x(angles[f"{prefix}ElbowYaw"])
+                   @ _rot_z(angles[f"{prefix}ElbowRoll"]))
+        thigh = (torso.lower_frame[s] @ _rot_x(angles[f"{prefix}HipRoll"])
+                 @ _rot_y(angles[f"{prefix}HipPitch"]))
+        tibia = thigh @ _rot_y(angles[f"{prefix}KneePitch"])
+        out[f"{prefix}UpperArm"] = upper_arm[:, :, 0]
+        out[f"{prefix}LowerArm"] = forearm[:, :, 0]
+        out[f"{prefix}Palm"] = forearm[:, :, 2]
+        out[f"{prefix}Thigh"] = -thigh[:, :, 2]
+        out[f"{prefix}Tibia"] = -tibia[:, :, 2]
+    return out
+
+
+def _place_points(directions: dict[str, np.ndarray], shape: BodyShape, torso: _Torso,
+                  foot_yaw_rad: np.ndarray | None) -> np.ndarray:
+    """``(n, 25, 3)`` world points of a skeleton whose segments point along ``directions``
+    (world unit vectors: ``Head``, and per side ``UpperArm``, ``LowerArm``, ``Thigh``,
+    ``Tibia`` and ``Palm``, a direction across the forearm for the thumb)."""
     n = len(torso.spine_base)
     points = np.zeros((n, N_JOINTS, 3))
 
@@ -278,32 +305,24 @@ def _pose_world(angles: dict[str, np.ndarray], shape: BodyShape, torso: _Torso,
     put("SpineShoulder", torso.spine_shoulder)
     neck = torso.spine_shoulder + shape.neck_m * torso.head_frame[:, :, 2]
     put("Neck", neck)
-    head_dir = _apply(torso.head_frame @ _rot_z(angles["HeadYaw"]) @ _rot_y(angles["HeadPitch"]),
-                      (0.0, 0.0, 1.0))
-    put("Head", neck + shape.head_m * head_dir)
+    put("Head", neck + shape.head_m * directions["Head"])
     for s, prefix, side in ((1.0, "L", "Left"), (-1.0, "R", "Right")):
         shoulder = torso.shoulder[s]
-        upper_arm = (torso.upper_frame[s] @ _rot_y(angles[f"{prefix}ShoulderPitch"])
-                     @ _rot_z(angles[f"{prefix}ShoulderRoll"]))
-        elbow = shoulder + shape.upper_arm_m * upper_arm[:, :, 0]
-        forearm = (upper_arm @ _rot_x(angles[f"{prefix}ElbowYaw"])
-                   @ _rot_z(angles[f"{prefix}ElbowRoll"]))
-        wrist = elbow + shape.forearm_m * forearm[:, :, 0]
+        forearm = directions[f"{prefix}LowerArm"]
+        elbow = shoulder + shape.upper_arm_m * directions[f"{prefix}UpperArm"]
+        wrist = elbow + shape.forearm_m * forearm
         put(f"Shoulder{side}", shoulder)
         put(f"Elbow{side}", elbow)
         put(f"Wrist{side}", wrist)
         # The hand continues the forearm (WristYaw is fixed, paper Section 7); the thumb sits to
         # the side of the palm. Neither point enters the angle equations.
-        put(f"Hand{side}", wrist + shape.hand_m * forearm[:, :, 0])
-        put(f"HandTip{side}", wrist + 1.8 * shape.hand_m * forearm[:, :, 0])
-        put(f"Thumb{side}", wrist + _apply(forearm, (0.6 * shape.hand_m, 0.0,
-                                                     0.45 * shape.hand_m)))
+        put(f"Hand{side}", wrist + shape.hand_m * forearm)
+        put(f"HandTip{side}", wrist + 1.8 * shape.hand_m * forearm)
+        put(f"Thumb{side}", wrist + (0.6 * shape.hand_m * forearm
+                                     + 0.45 * shape.hand_m * directions[f"{prefix}Palm"]))
         hip = torso.hip[s]
-        thigh = (torso.lower_frame[s] @ _rot_x(angles[f"{prefix}HipRoll"])
-                 @ _rot_y(angles[f"{prefix}HipPitch"]))
-        knee = hip - shape.thigh_m * thigh[:, :, 2]
-        tibia = thigh @ _rot_y(angles[f"{prefix}KneePitch"])
-        ankle = knee - shape.tibia_m * tibia[:, :, 2]
+        knee = hip + shape.thigh_m * directions[f"{prefix}Thigh"]
+        ankle = knee + shape.tibia_m * directions[f"{prefix}Tibia"]
         put(f"Hip{side}", hip)
         put(f"Knee{side}", knee)
         put(f"Ankle{side}", ankle)
@@ -318,6 +337,12 @@ def _pose_world(angles: dict[str, np.ndarray], shape: BodyShape, torso: _Torso,
         put(f"Foot{side}", ankle + shape.foot_m * forward
             - np.array([0.0, 0.0, 0.75 * shape.ankle_height_m]))
     return points
+
+
+def _pose_world(angles: dict[str, np.ndarray], shape: BodyShape, torso: _Torso,
+                foot_yaw_rad: np.ndarray | None) -> np.ndarray:
+    """``(n, 25, 3)`` world points of a skeleton posed with NAO joint angles."""
+    return _place_points(_nao_directions(angles, torso), shape, torso, foot_yaw_rad)
 
 
 def pose_points(angles_by_joint: Mapping[str, Any], shape: BodyShape | str = "average", *,
@@ -359,6 +384,132 @@ def pose_points(angles_by_joint: Mapping[str, Any], shape: BodyShape | str = "av
     feet = None if foot_yaw_rad is None else _per_frame(foot_yaw_rad, n, (2,))
     world = _pose_world(angles, shape, _torso(shape, root, rotation, twist), feet)
     return camera.world_to_camera(world)
+
+
+# ---------------------------------------------------------------------------------------------
+# A demonstrator posed by a robot's own joint angles (``synth --robot``).
+
+def truth_roles(robot) -> tuple[str, ...]:
+    """The roles a robot-posed demonstrator's ground truth holds: every role GA-LVVJ decides
+    from link vectors on this robot (``limbs.decided_roles``) and its head's."""
+    from .limbs import decided_roles
+
+    head = tuple(r for r in robot.structure.head if r is not None)
+    return tuple(r for r in decided_roles(robot.structure) if r in robot.roles) + head
+
+
+def robot_segment_directions(robot, joint_angles_rad: np.ndarray
+                             ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Where a robot's links point, each in the frame of the link it hangs from, by Pinocchio's
+    forward kinematics (not by the mapping's formulas).
+
+    Args:
+        robot: a loaded :class:`~imitate_eval.robot.Robot`.
+        joint_angles_rad: ``(n, n_joints)`` its joint angles.
+
+    Returns:
+        ``(directions, waist)``: link -> ``(n, 3)`` unit vectors in body axes (x forward,
+        y left, z up) of the upper arms and forearms in the ``Torso`` link frame, the thighs and
+        tibias in the ``Pelvis`` one (the robot's link vectors, ``Robot.link_axes``), ``Head``
+        posed with the head's yaw joint at 0 (the Kinect's Head point does not move with a yaw,
+        which face tracking gives), and per side a ``Palm`` direction across the forearm; and
+        ``waist (n, 3, 3)``, the ``Torso`` frame's rotation on the ``Pelvis`` one (the identity
+        on a robot without a waist).
+    """
+    angles = np.atleast_2d(np.asarray(joint_angles_rad, dtype=float))
+    q = np.stack([robot.configuration(a) for a in angles])
+    rotations = robot.link_rotations_batch(q, mothers=True)
+    torso, pelvis = rotations["Torso"], rotations["Pelvis"]
+    out = {}
+    for side in "LR":
+        for link, mother in (("UpperArm", torso), ("LowerArm", torso), ("Thigh", pelvis),
+                             ("Tibia", pelvis)):
+            name = f"{side}{link}"
+            relative = np.einsum("nji,njk->nik", mother, rotations[name])
+            out[name] = relative @ robot.link_axes[name]
+            if link == "LowerArm":
+                axis = robot.link_axes[name]
+                across = np.cross(axis, (0.0, 1.0, 0.0) if abs(axis[1]) < 0.9 else (1.0, 0, 0))
+                out[f"{side}Palm"] = relative @ (across / np.linalg.norm(across))
+    yaw_role = robot.structure.head[0]
+    if yaw_role is not None:
+        still = angles.copy()
+        still[:, robot.joint_index[robot.roles[yaw_role]]] = 0.0
+        head = robot.link_rotations_batch(np.stack([robot.configuration(a) for a in still]),
+                                          mothers=True)
+        head_relative = np.einsum("nji,njk->nik", head["Torso"], head["Head"])
+    else:
+        head_relative = np.einsum("nji,njk->nik", torso, rotations["Head"])
+    out["Head"] = head_relative @ robot.link_axes["Head"]
+    return out, np.einsum("nji,njk->nik", pelvis, torso)
+
+
+def _robot_world(robot, joint_angles_rad: np.ndarray, shape: BodyShape, root_m: np.ndarray,
+                 root_rotation: np.ndarray, foot_yaw_rad: np.ndarray | None
+                 ) -> tuple[np.ndarray, _Torso]:
+    directions, waist = robot_segment_directions(robot, joint_angles_rad)
+    n = len(root_m)
+    torso = _torso(shape, root_m, root_rotation, np.zeros((n, 3)), relative=waist)
+    world = {"Head": _apply(torso.head_frame, directions["Head"])}
+    for s, prefix in ((1.0, "L"), (-1.0, "R")):
+        for link in ("UpperArm", "LowerArm", "Palm"):
+            world[f"{prefix}{link}"] = _apply(torso.upper_frame[s], directions[f"{prefix}{link}"])
+        for link in ("Thigh", "Tibia"):
+            world[f"{prefix}{link}"] = _apply(torso.lower_frame[s], directions[f"{prefix}{link}"])
+    return _place_points(world, shape, torso, foot_yaw_rad), torso
+
+
+def pose_robot_points(robot, joint_angles_rad: np.ndarray, shape: BodyShape | str = "average",
+                      *, root_position_m: Any = None, root_rotation: Any = None,
+                      camera: CameraPlacement | None = None) -> np.ndarray:
+    """Kinect points of an ideal demonstrator posed by a robot's own joint angles.
+
+    The demonstrator's virtual joints sit on the robot's joint axes: each limb segment points,
+    in its torso-segment frame of the mapping (the upper torso's per-side frames for the arms,
+    the lower torso's for the legs, the head frame for the head), where the robot's link points
+    in its mother link's frame, by Pinocchio's forward kinematics of the robot's URDF
+    (:func:`robot_segment_directions`), with the demonstrator's own segment lengths; the upper
+    torso turns on the lower one as the robot's waist does. The inverse of the mapping on that
+    robot (``galvvj_angles(..., robot=robot)``) for every angle it decides, computed without it.
+
+    Args:
+        robot: a loaded robot.
+        joint_angles_rad: ``(n, n_joints)`` or ``(n_joints,)`` the robot's joint angles.
+        shape, root_position_m, root_rotation, camera: as :func:`pose_points`.
+
+    Returns:
+        ``(n, 25, 3)`` Kinect camera-space metres, SDK joint order.
+    """
+    shape = BODY_SHAPES[shape] if isinstance(shape, str) else shape
+    camera = CameraPlacement() if camera is None else camera
+    angles = np.atleast_2d(np.asarray(joint_angles_rad, dtype=float))
+    n = len(angles)
+    if root_position_m is None:
+        root_position_m = (0.0, 0.0, standing_root_height_m(shape))
+    root = _per_frame(root_position_m, n, (3,))
+    rotation = _per_frame(np.eye(3) if root_rotation is None else root_rotation, n, (3, 3))
+    world, _ = _robot_world(robot, angles, shape, root, rotation, None)
+    return camera.world_to_camera(world)
+
+
+def _robot_program(robot, points_m: np.ndarray, time_s: np.ndarray,
+                   nao_angles: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The robot's joint angles for a program posed with NAO's angles: the angles its own
+    GA-LVVJ finds on the noise-free NAO-posed skeleton (so that the motion is the program's on
+    every robot, feet planted), clipped into its limits; the head's yaw is the program's.
+    ``(n, n_joints)``; the joints of no truth role keep the initial posture."""
+    from .mapping import galvvj_angles
+    from .robot_description import ROLE_INDEX
+
+    found = galvvj_angles(points_m, time_s=time_s, robot=robot)
+    out = np.tile(robot.initial_joint_angles(), (len(points_m), 1))
+    signs = dict(zip(("HeadYaw", "HeadPitch"), robot.structure.head_signs, strict=True))
+    for role in truth_roles(robot):
+        k = robot.joint_index[robot.roles[role]]
+        value = (nao_angles["HeadYaw"] if role == "HeadYaw"
+                 else found.angles_rad[:, ROLE_INDEX[role]])
+        out[:, k] = np.clip(signs.get(role, 1.0) * value, robot.lower_rad[k], robot.upper_rad[k])
+    return out
 
 
 def leg_angles_for_ankle(ankle_from_hip_m: np.ndarray, thigh_m: float, tibia_m: float
@@ -806,7 +957,7 @@ def _stable_seed(seed: int, *names: str) -> list[int]:
 
 def synthesize(program: str, shape: BodyShape | str = "average", *, seed: int = 0,
                noise: bool = True, fps: float = 30.0, duration_scale: float = 1.0,
-               camera: CameraPlacement | None = None) -> SynthResult:
+               camera: CameraPlacement | None = None, robot: Any = None) -> SynthResult:
     """A synthetic demonstrator session with ground truth and known events.
 
     Args:
@@ -818,6 +969,10 @@ def synthesize(program: str, shape: BodyShape | str = "average", *, seed: int = 
         fps: frame rate of the session.
         duration_scale: stretches the program in time (times the shape's ``tempo``).
         camera: Kinect placement (default :class:`CameraPlacement`, level, 2.5 m, 0.8 m high).
+        robot: a loaded robot other than NAO: the demonstrator is posed by that robot's own
+            joint angles (:func:`pose_robot_points`; the program's NAO-posed motion mapped onto
+            it, clipped into its limits) and the truth names that robot's joints
+            (:func:`truth_roles`). Default: NAO's angles, posed analytically.
     """
     if program not in PROGRAMS:
         raise ImitateEvalError(f"unknown synthetic program {program!r} "
@@ -837,10 +992,27 @@ def synthesize(program: str, shape: BodyShape | str = "average", *, seed: int = 
     angles, torso = _solve_motion(motion, shape, reach=0.993)
     world = _pose_world(angles, shape, torso, motion.foot_yaw)
     points = camera.world_to_camera(world)
+    truth = {name: angles[name].copy() for name in POSE_JOINTS}
+    face = np.column_stack((-angles["HeadPitch"], angles["HeadYaw"], np.zeros(n)))
+    if robot is not None:
+        # Posed again by the robot's own angles (the program's motion on that robot).
+        joint_angles = _robot_program(robot, points, t, angles)
+        world, _ = _robot_world(robot, joint_angles, shape, torso.spine_base, torso.lower,
+                                motion.foot_yaw)
+        points = camera.world_to_camera(world)
+        truth = {robot.roles[r]: joint_angles[:, robot.joint_index[robot.roles[r]]].copy()
+                 for r in truth_roles(robot)}
+        signs = dict(zip(("HeadYaw", "HeadPitch"), robot.structure.head_signs, strict=True))
+        for k, role in ((0, "HeadPitch"), (1, "HeadYaw")):
+            if role in robot.roles:
+                value = signs[role] * truth[robot.roles[role]]
+                face[:, k] = -value if role == "HeadPitch" else value
 
     events = {"program": program, "shape": shape.name, "fps": fps, "n_frames": n,
               "duration_scale": duration_scale, "camera": dataclasses.asdict(camera)}
     events.update(motion.events)
+    if robot is not None:
+        events["robot"] = robot.name
     if program == "experiment1":
         lift = world[:, JOINT_INDEX["AnkleLeft"], 2] - world[0, JOINT_INDEX["AnkleLeft"], 2]
         above = np.flatnonzero(lift > 0.05)
@@ -848,8 +1020,6 @@ def synthesize(program: str, shape: BodyShape | str = "average", *, seed: int = 
         events["left_foot_above_h0_frame"] = int(above[0]) if above.size else None
         events["max_left_foot_lift_m"] = float(lift.max())
 
-    truth = {name: angles[name].copy() for name in POSE_JOINTS}
-    face = np.column_stack((-angles["HeadPitch"], angles["HeadYaw"], np.zeros(n)))
     hand_state = motion.hand_state
     joint_state = None
     if noise:
@@ -873,11 +1043,14 @@ SESSION_FORMATS: tuple[str, ...] = ("parquet", "csv", "csv.gz")
 
 
 def write_synthetic(result: SynthResult, out_dir: str | Path, fmt: str = "parquet") -> Path:
-    """Write ``<program>_<shape>.<fmt>`` into ``out_dir`` (atomically); return its path."""
+    """Write ``<program>_<shape>.<fmt>`` (``<program>_<shape>_<robot>.<fmt>`` for a session posed
+    for another robot than NAO) into ``out_dir`` (atomically); return its path."""
     from .ingest import write_session
 
     if fmt not in SESSION_FORMATS:
         raise ImitateEvalError(f"--format: unknown session format {fmt!r} (known: "
                                f"{', '.join(SESSION_FORMATS)})")
-    path = Path(out_dir) / f"{result.events['program']}_{result.events['shape']}.{fmt}"
+    robot = result.events.get("robot")
+    stem = f"{result.events['program']}_{result.events['shape']}"
+    path = Path(out_dir) / (f"{stem}.{fmt}" if robot is None else f"{stem}_{robot}.{fmt}")
     return write_session(result.session, path)
