@@ -9,6 +9,7 @@ the centre of mass inside the robot's own support and leave no key joint without
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -19,6 +20,7 @@ from typer.testing import CliRunner
 from imitate_eval import report
 from imitate_eval.cli import app
 from imitate_eval.config import Config, MappingConfig
+from imitate_eval.limbs import solution_ranges
 from imitate_eval.mapping import PER_FRAME_RULES, AngleRules, galvvj_angles, map_session
 from imitate_eval.pipeline import angle_error, run_pipeline
 from imitate_eval.robot import load_robot
@@ -27,6 +29,8 @@ from imitate_eval.similarity import evaluate_similarity
 from imitate_eval.synth import pose_robot_points, synthesize, truth_roles
 from test_mapping import random_rotation, random_shape
 
+#: Knees in the round trip are bent more than this (the mapping's max_hyperextension_rad, 0.2).
+KNEE_BENT_RAD = 0.25
 LIMB_LINKS = ("LUpperArm", "RUpperArm", "LLowerArm", "RLowerArm", "LThigh", "RThigh", "LTibia",
               "RTibia")
 
@@ -39,12 +43,23 @@ def robot(request):
 def random_robot_angles(robot, rng: np.random.Generator, n: int,
                         margin_rad: float = 0.05) -> np.ndarray:
     """``(n, n_joints)``: every truth role's joint uniform inside its limits (``margin_rad``
-    from each end), the other joints at the initial posture."""
+    from each end), the other joints at the initial posture. Where a pair's second joint has a
+    range wider than a half-turn, only the half-turn the mapping returns
+    (``limbs.solution_ranges``: beyond it the same link direction has another solution inside
+    the limits, and either is right)."""
+    limits = {j: (lo, hi) for j, lo, hi in zip(robot.joint_names, robot.lower_rad,
+                                               robot.upper_rad, strict=True)}
+    ranges = solution_ranges(robot.structure, robot.roles, limits)
     angles = np.tile(robot.initial_joint_angles(), (n, 1))
     for role in truth_roles(robot):
         k = robot.joint_index[robot.roles[role]]
-        angles[:, k] = rng.uniform(robot.lower_rad[k] + margin_rad,
-                                   robot.upper_rad[k] - margin_rad, n)
+        lo, hi = ranges[role]
+        if role.endswith("KneePitch"):
+            # Bent more than max_hyperextension_rad either way: a straighter knee may bend
+            # either way, and the mapping reads which from the frame before.
+            lo, hi = (max(lo, KNEE_BENT_RAD), hi) if hi > -lo else (lo, min(hi, -KNEE_BENT_RAD))
+        assert hi - lo > 0.5, (role, lo, hi)
+        angles[:, k] = rng.uniform(lo + margin_rad, hi - margin_rad, n)
     return angles
 
 
@@ -64,7 +79,11 @@ def test_round_trip_from_random_angles_inside_the_limits_is_exact(robot):
     rotation = np.stack([random_rotation(rng) for _ in range(n)])
     points = pose_robot_points(robot, truth, random_shape(rng), root_rotation=rotation,
                                root_position_m=rng.uniform(-1, 1, (n, 3)))
-    mapped = galvvj_angles(points, rules=PER_FRAME_RULES, robot=robot)
+    # Frames are independent draws: each is mapped on its own, from the initial posture (a
+    # knee bent less than max_hyperextension_rad keeps the bend side of the frame before).
+    parts = [galvvj_angles(points[i:i + 1], rules=PER_FRAME_RULES, robot=robot)
+             for i in range(n)]
+    mapped = dataclasses.replace(parts[0], angles_rad=np.vstack([p.angles_rad for p in parts]))
     roles = [r for r in truth_roles(robot) if r != "HeadYaw"]
     assert len(roles) >= 15
     for role in roles:

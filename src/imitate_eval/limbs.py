@@ -611,3 +611,48 @@ def decided_roles(structure: RobotStructure) -> tuple[str, ...]:
     for limb in structure.limbs:
         out += [r for r in limb.chain]
     return tuple(out) + structure.waist
+
+
+def solution_ranges(structure: RobotStructure, roles: Mapping[str, str],
+                    limits: Mapping[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
+    """Role -> the part of its joint's range in which the mapping returns its angle.
+
+    A pair of joints that points a link has two solutions for most directions (the second
+    angle ``phi + delta`` or ``phi - delta``, the first turned by a half-turn). The mapping takes
+    the half-turn of the second joint's solutions that holds the middle of its range
+    (:func:`pair_constants`); where a range is wider than that half-turn (Unitree G1's hip roll,
+    -0.52 .. 2.97 rad), the angles beyond it point the link as an angle inside it does, and are
+    never returned. This gives, for each pair's second role, its limits ``limits[joint]``
+    intersected with that half-turn; every other role keeps its joint's limits.
+    """
+    out = {role: limits[joint] for role, joint in roles.items()}
+    from .robot_description import ROLES
+
+    def narrow(slot: float, row: np.ndarray, offset: int) -> None:
+        if slot < 0:
+            return
+        role = ROLES[int(slot)]
+        phi, sigma = float(row[offset + 2]), float(row[offset + 3])
+        start, end = (phi, phi + math.pi) if sigma > 0 else (phi - math.pi, phi)
+        lo, hi = out[role]
+        best = (lo, lo)
+        for turn in (-2.0 * math.pi, 0.0, 2.0 * math.pi):
+            a, b = max(lo, start + turn), min(hi, end + turn)
+            if b - a > best[1] - best[0]:
+                best = (a, b)
+        out[role] = best
+
+    for limb in structure.limbs:
+        row = structure.spec[limb.block]
+        if limb.method == lk.FRAME:
+            narrow(row[lk.L_ESLOT + 1], row, lk.L_EPAIR)
+        else:
+            narrow(row[lk.L_S2], row, lk.L_PAIR1)
+        if limb.method == lk.SEQ:
+            narrow(row[lk.L_B], row, lk.L_PAIR2)
+        if int(row[lk.L_ANKLE]) == lk.ANKLE_PAIR:
+            narrow(row[lk.L_A2], row, lk.L_ANK_PAIR)
+    waist = structure.spec[lk.BLOCK_WAIST]
+    if int(waist[lk.W_COUNT]) == 3:
+        narrow(waist[lk.W_SLOTS + 1], waist, lk.W_PAIR)
+    return out
