@@ -199,3 +199,49 @@ def test_the_command_line_synthesises_and_maps_for_the_robot(robot, tmp_path):
     assert set(errors["role"]) >= {"LShoulderPitch", "LShoulderRoll", "LElbowRoll", "LKneePitch"}
     text = (out / "report.md").read_text()
     assert "n/a" not in text.split("## ")[1]     # Table 1 has a figure on every row
+
+
+@pytest.fixture(scope="module")
+def short_waves(robot, tmp_path_factory):
+    """Two short noise-free waves of demonstrators of different build, posed by the robot."""
+    from imitate_eval.synth import write_synthetic
+
+    folder = tmp_path_factory.mktemp(f"waves_{robot.name}")
+    posed_for = None if robot.name == "nao" else robot
+    return [write_synthetic(synthesize("wave", shape, noise=False, duration_scale=0.6,
+                                       robot=posed_for), folder)
+            for shape in ("average", "tall")]
+
+
+def test_compare_runs_on_the_robot(robot, short_waves, tmp_path):
+    out = tmp_path / "cmp"
+    ran = CliRunner().invoke(app, ["compare", *map(str, short_waves), "--robot", robot.name,
+                                   "--variants", "galvvj,single-torso", "--jobs", "1",
+                                   "--out", str(out)])
+    assert ran.exit_code == 0, ran.output
+    table = pd.read_csv(out / "comparison.csv")
+    assert len(table) == 4 and (table["status"] == "ok").all()
+    galvvj = table[table["variant"] == "galvvj"]
+    # Posed by the robot's own angles: GA-LVVJ finds them (noise-free), the single torso does not
+    # do better.
+    assert (galvvj["truth_mean_abs_error_rad"] < 1e-3).all()
+    assert f"Robot `{robot.name}`" in (out / "comparison.md").read_text()
+
+
+def test_learn_runs_on_the_robots_own_joints(robot, short_waves, tmp_path):
+    joints = [robot.roles["RShoulderPitch"], robot.roles["RElbowRoll"]]
+    out = tmp_path / "learn"
+    ran = CliRunner().invoke(app, ["learn", *map(str, short_waves), "--robot", robot.name,
+                                   "--joints", ",".join(joints), "--components", "6",
+                                   "--out", str(out)])
+    assert ran.exit_code == 0, ran.output
+    learned = pd.read_csv(out / "learned.csv")
+    spans = []
+    for joint in joints:
+        assert (out / f"learned_{joint}.png").is_file()
+        values = learned[joint].to_numpy(dtype=float)
+        assert np.isfinite(values).all()
+        spans.append(np.ptp(values))
+    # A regression of the demonstrations: the waving arm moves as they do.
+    assert max(spans) > 0.05
+    assert ", ".join(joints) in (out / "learned.md").read_text()

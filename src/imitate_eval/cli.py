@@ -262,8 +262,8 @@ def _top_level(
 
 RobotOption = Annotated[str, typer.Option(
     "--robot", metavar="NAME|TOML|URDF",
-    help="Robot preset (nao, romeo, talos, g1, icub), a robot description file (.toml, docs/robots.md) or a "
-         "URDF file with Aldebaran joint names.")]
+    help="Robot preset (nao, romeo, talos, g1, icub), a robot description file (.toml, "
+         "docs/robots.md) or a URDF file with Aldebaran joint names.")]
 RerunOption = Annotated[bool, typer.Option(
     "--rerun", metavar="",
     help="Also write recording.rrd, the run in 3D with its time series, for the Rerun viewer "
