@@ -245,3 +245,32 @@ def test_learn_runs_on_the_robots_own_joints(robot, short_waves, tmp_path):
     # A regression of the demonstrations: the waving arm moves as they do.
     assert max(spans) > 0.05
     assert ", ".join(joints) in (out / "learned.md").read_text()
+
+
+def test_walk_moves_the_robots_base_by_the_demonstrators_step_and_turn(robot):
+    from imitate_eval.config import config_from_dict
+
+    synth = synthesize("walk", "average", noise=False,
+                       robot=None if robot.name == "nao" else robot)
+    dx_true, dy_true = synth.events["displacement_m"]
+    # thresholds below the program's movements (as tests/test_pipeline.py's NAO walk)
+    config = config_from_dict({"modes": {"d0_m": 0.05, "omega0_rad": 0.1}})
+    result = run_pipeline(synth.session, robot, config)
+    assert result.summary["com_outside_support_steps"] == 0
+    end = result.frames.iloc[-1]
+    assert np.hypot(end["base_x"] - dx_true, end["base_y"] - dy_true) <= 0.06
+    assert abs(end["base_yaw"] - synth.events["turn_rad"]) <= 0.11
+
+
+def test_a_urdf_the_mapping_cannot_place_is_one_line_naming_the_missing_roles(tmp_path):
+    """Talos's URDF on its own (no description): its joints carry no Aldebaran names."""
+    from imitate_eval.synth import write_synthetic
+
+    talos = load_robot("talos")
+    session = write_synthetic(synthesize("wave", noise=False, duration_scale=0.3), tmp_path)
+    ran = CliRunner().invoke(app, ["map", str(session), "--robot", str(talos.urdf_path),
+                                   "--out", str(tmp_path / "run")])
+    assert ran.exit_code == 1
+    assert ran.output.count("\n") == 1, ran.output
+    assert "LShoulderPitch" in ran.output and "docs/robots.md" in ran.output
+    assert not (tmp_path / "run").exists()
