@@ -198,7 +198,11 @@ def test_the_command_line_synthesises_and_maps_for_the_robot(robot, tmp_path):
     assert errors["mean_abs_error_rad"].notna().all()
     assert set(errors["role"]) >= {"LShoulderPitch", "LShoulderRoll", "LElbowRoll", "LKneePitch"}
     text = (out / "report.md").read_text()
-    assert "n/a" not in text.split("## ")[1]     # Table 1 has a figure on every row
+    tables = text[text.index("## Joint errors"):text.index("## Figures")]
+    assert "## Error against the ground truth" in tables
+    assert "n/a" not in tables      # Table 1 and the truth table: a figure on every row
+    for role in ("LShoulderRoll", "LElbowRoll", "RKneePitch"):
+        assert robot.roles[role] in tables
 
 
 @pytest.fixture(scope="module")
