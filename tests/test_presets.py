@@ -278,3 +278,24 @@ def test_a_urdf_the_mapping_cannot_place_is_one_line_naming_the_missing_roles(tm
     assert ran.output.count("\n") == 1, ran.output
     assert "LShoulderPitch" in ran.output and "docs/robots.md" in ran.output
     assert not (tmp_path / "run").exists()
+
+
+def test_posing_by_pinocchio_on_nao_is_the_analytic_nao_posing():
+    """``pose_robot_points`` (Pinocchio's forward kinematics of NAO's URDF) and ``pose_points``
+    (NAO's joint chains written out, synth.py) put every point the mapping reads at the same
+    place (head yaw 0: the Kinect's Head point does not follow a yaw; the thumbs sit beside the
+    palm by each one's own convention)."""
+    from imitate_eval.skeleton import JOINT_INDEX
+    from imitate_eval.synth import pose_points
+
+    nao = load_robot("nao")
+    rng = np.random.default_rng(5)
+    n = 300
+    angles = random_robot_angles(nao, rng, n)
+    named = {role: angles[:, nao.joint_index[nao.roles[role]]] for role in truth_roles(nao)}
+    named["HeadYaw"] = np.zeros(n)
+    rotation = np.stack([random_rotation(rng) for _ in range(n)])
+    by_pinocchio = pose_robot_points(nao, angles, "broad", root_rotation=rotation)
+    by_formula = pose_points(named, "broad", root_rotation=rotation)
+    keep = [k for name, k in JOINT_INDEX.items() if not name.startswith("Thumb")]
+    np.testing.assert_allclose(by_pinocchio[:, keep], by_formula[:, keep], atol=1e-12, rtol=0)
