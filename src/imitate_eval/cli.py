@@ -262,7 +262,7 @@ def _top_level(
 
 RobotOption = Annotated[str, typer.Option(
     "--robot", metavar="NAME|TOML|URDF",
-    help="Robot preset (nao, romeo, talos, g1, icub), a robot description file (.toml, "
+    help="Robot preset (nao, romeo, talos, icub, g1), a robot description file (.toml, "
          "docs/robots.md) or a URDF file with Aldebaran joint names.")]
 RerunOption = Annotated[bool, typer.Option(
     "--rerun", metavar="",

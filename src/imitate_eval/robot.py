@@ -1,4 +1,4 @@
-"""Robot models on Pinocchio: NAO H25 V5 built in, Romeo from example-robot-data, or a URDF.
+"""Robot models on Pinocchio: NAO H25 V5 built in, other presets from example-robot-data, a URDF.
 
 A :class:`Robot` wraps a Pinocchio model with a free-flyer root and exposes everything in the
 *independent* coordinates: a joint that mimics another (NAO's RHipYawPitch follows LHipYawPitch,

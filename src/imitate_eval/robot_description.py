@@ -50,7 +50,7 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 #: The robot presets, each a description file ``imitate_eval/robots/<name>.toml``.
-PRESETS: tuple[str, ...] = ("nao", "romeo", "talos", "g1", "icub")
+PRESETS: tuple[str, ...] = ("nao", "romeo", "talos", "icub", "g1")
 
 #: Roles beyond NAO's joints: the thigh's own twist (NAO has none: its HipYawPitch turns about a
 #: 45-degree axis and is held) and a waist.
