@@ -23,6 +23,7 @@ from imitate_eval.ingest import read_session
 from imitate_eval.mapping import map_session
 from imitate_eval.robot import load_robot
 from imitate_eval.skeleton import JOINT_INDEX
+from imitate_eval.synth import synthesize
 from recording_writers import node_kinect2_frames, write_json
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "node_kinect2_frames.json"
@@ -150,11 +151,19 @@ def test_exercisecheck_records_of_20_joints(tmp_path):
     for f in range(4):
         np.testing.assert_allclose(session.points_m[f, :20], points(0, f)[:20], rtol=0,
                                    atol=1e-12)
-    dropped = [JOINT_INDEX[name] for name in ("SpineShoulder", "HandTipLeft", "ThumbLeft",
-                                              "HandTipRight", "ThumbRight")]
+    dropped = [JOINT_INDEX[name] for name in ("HandTipLeft", "ThumbLeft", "HandTipRight",
+                                              "ThumbRight")]
     assert np.isnan(session.points_m[:, dropped]).all()
     assert (session.joint_state[:, dropped] == 0).all()
-    assert (np.delete(session.joint_state, dropped, axis=1) == 2).all()
+    # SpineShoulder = 0.59 Neck + 0.57 SpineMid - 0.16 SpineBase (docs/session-format.md), and
+    # the fixture's points are affine in the joint number J (Neck 2, SpineMid 1, SpineBase 0):
+    # the estimate is the fixture's formula at J = 0.59 * 2 + 0.57 * 1 = 1.75, inferred.
+    ss = JOINT_INDEX["SpineShoulder"]
+    for f in range(4):
+        x, y, z = 0.01 * 1.75 - 0.2 + 0.002 * f, 0.6 - 0.05 * 1.75, 2.4 + 0.004 * 1.75
+        np.testing.assert_allclose(session.points_m[f, ss], [x, y, z], rtol=0, atol=1e-12)
+    assert (session.joint_state[:, ss] == 1).all()
+    assert (np.delete(session.joint_state, dropped + [ss], axis=1) == 2).all()
 
 
 def test_large_tracking_ids_stay_exact(tmp_path):
@@ -251,16 +260,39 @@ def test_cli_map_and_import_take_fps(tmp_path):
                    "--fps 30.0: a session file has its own times")
 
 
-def test_exercisecheck_records_import_but_do_not_map(tmp_path):
-    """Without SpineShoulder (a point of the upper-torso frames) no frame can be mapped: import
-    converts such a recording, map refuses it before writing anything."""
-    session = dataclasses.replace(read_session(WAVE), face_angles_rad=None)
+def test_exercisecheck_records_map_with_an_inferred_spine_shoulder(tmp_path):
+    """An ideal skeleton (the synthetic wave without noise) written as ExerciseCheck records,
+    joints 20..24 removed: import writes SpineShoulder as the documented estimate, inferred, and
+    map runs end to end, its summary and report counting SpineShoulder inferred in every frame
+    (every arm angle and the head pitch use it)."""
+    session = synthesize("wave", noise=False).session
     records = [frame["bodies"][2] for frame in node_kinect2_frames(session)]
     for record in records:
         record["joints"] = record["joints"][:20]
     path = write_json(records, tmp_path / "ec.json")
     result = invoke("import", path, "--out", tmp_path / "ec.parquet", "--fps", "30")
     assert result.exit_code == 0, result.output
-    one_line_error(invoke("map", path, "--out", tmp_path / "run", "--fps", "30"),
-                   "no frame can be mapped")
-    assert not (tmp_path / "run").exists()
+    imported = read_session(tmp_path / "ec.parquet")
+    p = session.points_m
+    ss = JOINT_INDEX["SpineShoulder"]
+    expected = (0.59 * p[:, JOINT_INDEX["Neck"]] + 0.57 * p[:, JOINT_INDEX["SpineMid"]]
+                - 0.16 * p[:, JOINT_INDEX["SpineBase"]])
+    np.testing.assert_allclose(imported.points_m[:, ss], expected, rtol=0, atol=1e-12)
+    assert (imported.joint_state[:, ss] == 1).all()
+    np.testing.assert_array_equal(imported.points_m[:, :20], p[:, :20])
+
+    n = session.n_frames
+    result = invoke("map", path, "--out", tmp_path / "run", "--fps", "30")
+    assert result.exit_code == 0, result.output
+    assert f"{n} frames ({n} valid" in result.stdout
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["inferred_points"] == {"SpineShoulder": n}
+    assert summary["inferred_frames"] == n == summary["valid_frames"]
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert f"| Kinect points only inferred (frames) | SpineShoulder {n} |" in report
+    # under the "hold" policy inferred points are not used: no frame can be mapped
+    config = tmp_path / "hold.toml"
+    config.write_text('[mapping]\ninferred_policy = "hold"\n')
+    one_line_error(invoke("map", path, "--out", tmp_path / "held", "--fps", "30",
+                          "--config", config), "no frame can be mapped")
+    assert not (tmp_path / "held").exists()

@@ -807,9 +807,11 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
     keys = [_body_key(f, record, path) for f, record in records]
     _no_body_twice([f for f, _ in records], keys, "trackingId", path)
     present = list(dict.fromkeys(keys))
-    points = [_node_kinect2_points(f, record, path) for f, record in records]
-    tracked = [sum(int(np.isfinite(p).all(axis=1).sum())
-                   for p, k in zip(points, keys, strict=True) if k == b) for b in present]
+    points, states = zip(*(_node_kinect2_points(f, record, path) for f, record in records),
+                         strict=True) if records else ((), ())
+    # joints read with coordinates (an estimated SpineShoulder, state 1, does not count)
+    tracked = [sum(int((s == TrackingState.TRACKED).sum())
+                   for s, k in zip(states, keys, strict=True) if k == b) for b in present]
     chosen = present[choose_body(present, tracked, body, path, "trackingId")]
     mine = [i for i, k in enumerate(keys) if k == chosen]
 
@@ -822,15 +824,18 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
         n = len(frames)
         frame = np.arange(n, dtype=np.int64)
         points_m = np.full((n, N_JOINTS, 3), np.nan)
+        joint_state = np.zeros((n, N_JOINTS), dtype=np.int8)
         hands = np.full((n, 2), float(HandState.NOT_TRACKED))
         for i in mine:
             points_m[records[i][0]] = points[i]
+            joint_state[records[i][0]] = states[i]
             hands[records[i][0]] = hands_of(i)
         times = frame_times
         what = "body frame"
     else:
         frame = np.array([records[i][0] for i in mine], dtype=np.int64)
         points_m = np.stack([points[i] for i in mine])
+        joint_state = np.stack([states[i] for i in mine])
         hands = np.array([hands_of(i) for i in mine])
         times = [_time_ms(records[i][1], records[i][0], path) for i in mine]
         what = "body record"
@@ -839,7 +844,7 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
     if any(plane is not None for plane in floors):
         planes = np.array([np.full(4, np.nan) if plane is None else plane for plane in floors])
         extra = dict(zip(FLOOR_COLUMNS, planes.T, strict=True))
-    table = _wide_table(points_m, frame=frame, time_s=time_s,
+    table = _wide_table(points_m, joint_state, frame=frame, time_s=time_s,
                         **dict(zip(HAND_COLUMNS, hands.T, strict=True)),
                         body_id=np.full(len(frame), chosen, dtype=np.int64), **extra)
     return session_from_frame(table, path, where=lambda i: f"frame {frame[i]}",
@@ -992,9 +997,10 @@ def _kinectron_number(entry: tuple[int, dict], name: str, path: Path,
     return float(checked_number(value, name, f"frame {f}", path, **limits))
 
 
-def _node_kinect2_points(f: int, record: dict, path: Path) -> np.ndarray:
-    """``(25, 3)`` camera-space metres of one body record; NaN where a coordinate is null and
-    for the joints a 20-joint (ExerciseCheck) record lacks."""
+def _node_kinect2_points(f: int, record: dict, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(25, 3)`` camera-space metres and ``(25,)`` tracking states of one body record: NaN,
+    state 0, where a coordinate is null and for the joints a 20-joint (ExerciseCheck) record
+    lacks, except SpineShoulder, which its layout derives (state 1, inferred)."""
     joints = record.get("joints")
     layout = NODE_KINECT2_LAYOUTS.get(len(joints)) if isinstance(joints, list) else None
     if layout is None:
@@ -1008,7 +1014,8 @@ def _node_kinect2_points(f: int, record: dict, path: Path) -> np.ndarray:
             values = np.array(rows, dtype=np.float64)  # None (JSON null) becomes NaN
             if np.isfinite(values[~np.isnan(values)]).all() and \
                     (np.abs(values[~np.isnan(values)]) <= COORDINATE_LIMIT_M).all():
-                return to_kinect_v2(layout, values[None])[0][0]
+                points_m, joint_state = to_kinect_v2(layout, values[None])
+                return points_m[0], joint_state[0]
     except (KeyError, TypeError, ValueError, OverflowError):
         pass
     for j, joint in enumerate(joints):  # find and name the faulty value

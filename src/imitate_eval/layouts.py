@@ -4,9 +4,11 @@ A session holds Kinect v2's 25 joints in metres, Kinect v2 camera space (:mod:`s
 ``docs/session-format.md``). Other trackers differ in four ways, and a :class:`SkeletonLayout`
 states each as data: the tracker's joints in its own order, which of them stands for each Kinect
 v2 joint, the rotation from its camera axes to Kinect v2's, its length unit, and what its
-per-joint confidence levels mean as Kinect tracking states. :func:`to_kinect_v2` converts any
-layout, so a third tracker is a third table, not code. ``docs/session-format.md`` ("Skeleton
-layouts") documents each choice below with its sources.
+per-joint confidence levels mean as Kinect tracking states. A Kinect v2 joint a tracker lacks
+may be *derived* (:class:`DerivedJoint`): estimated from joints it has, by a formula that is data
+too, and marked inferred. :func:`to_kinect_v2` converts any layout, so a third tracker is a third
+table, not code. ``docs/session-format.md`` ("Skeleton layouts") documents each choice below with
+its sources.
 """
 
 from __future__ import annotations
@@ -24,6 +26,48 @@ IDENTITY_AXES = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
 @dataclass(frozen=True)
+class DerivedJoint:
+    """A Kinect v2 joint estimated from others: ``joint = sum_k weights[k] * point_k``.
+
+    The weights sum to 1 (an affine combination), so the estimate moves with the body under
+    any translation and rotation and does not depend on the unit or the camera axes.
+
+    Attributes:
+        joint: the Kinect v2 joint estimated.
+        weights: Kinect v2 joint -> weight.
+        basis: how the weights were found, for the documentation.
+    """
+
+    joint: str
+    weights: Mapping[str, float]
+    basis: str = ""
+
+    def __post_init__(self) -> None:
+        unknown = [k for k in (self.joint, *self.weights) if k not in JOINT_INDEX]
+        if unknown:
+            raise ValueError(f"derived {self.joint}: unknown joints {unknown}")
+        if self.joint in self.weights:
+            raise ValueError(f"derived {self.joint}: the joint is among its own inputs")
+        if not np.isclose(sum(self.weights.values()), 1.0, rtol=0, atol=1e-12):
+            raise ValueError(f"derived {self.joint}: weights that do not sum to 1")
+        object.__setattr__(self, "weights", MappingProxyType(dict(self.weights)))
+
+
+#: SpineShoulder from the spine: ``0.59 Neck + 0.57 SpineMid - 0.16 SpineBase``, i.e. Neck +
+#: 0.57 (SpineMid - Neck) - 0.16 (SpineBase - Neck). Fitted by least squares on the frames of the
+#: real Kinect v2 recordings in ``datasets/real/`` where the four joints are tracked; on each
+#: recording, with the weights fitted on the three others, the estimate lies 0.5 mm from Kinect's
+#: own SpineShoulder on average (``benchmarks/spine_shoulder_estimate.py``; the figures and the
+#: alternatives measured are in ``docs/session-format.md``).
+SPINE_SHOULDER_FROM_SPINE = DerivedJoint(
+    joint="SpineShoulder", weights={"Neck": 0.59, "SpineMid": 0.57, "SpineBase": -0.16},
+    basis="least squares on the real Kinect v2 recordings of datasets/real/")
+
+#: The estimates a layout gets by default for the Kinect v2 joints it has no source for.
+DERIVED_JOINTS: tuple[DerivedJoint, ...] = (SPINE_SHOULDER_FROM_SPINE,)
+
+
+@dataclass(frozen=True)
 class SkeletonLayout:
     """One tracker's skeleton, and how it becomes the session's 25 Kinect v2 joints.
 
@@ -38,6 +82,9 @@ class SkeletonLayout:
         state_of_confidence: the Kinect tracking state of each confidence level (index = level),
             or None where the tracker reports none (then a joint with coordinates is tracked).
         aliases: other spellings of joint names found in files and documentation.
+        derived: the Kinect v2 joints without a source that are estimated from others (inferred,
+            state 1). None (the default): those of :data:`DERIVED_JOINTS` that the layout lacks
+            and whose inputs it has; ``()`` for none.
     """
 
     name: str
@@ -47,6 +94,7 @@ class SkeletonLayout:
     metres_per_unit: float = 1.0
     state_of_confidence: tuple[TrackingState, ...] | None = None
     aliases: Mapping[str, str] = field(default_factory=dict)
+    derived: tuple[DerivedJoint, ...] | None = None
 
     def __post_init__(self) -> None:
         unknown = [k for k in self.kinect_source if k not in JOINT_INDEX]
@@ -60,6 +108,19 @@ class SkeletonLayout:
             raise ValueError(f"layout {self.name}: axes_to_kinect is not a proper rotation")
         object.__setattr__(self, "kinect_source", MappingProxyType(dict(self.kinect_source)))
         object.__setattr__(self, "aliases", MappingProxyType(dict(self.aliases)))
+        if self.derived is None:
+            derived = tuple(d for d in DERIVED_JOINTS if d.joint not in self.kinect_source
+                            and all(k in self.kinect_source for k in d.weights))
+        else:
+            derived = tuple(self.derived)
+            for d in derived:
+                if d.joint in self.kinect_source:
+                    raise ValueError(f"layout {self.name}: derived {d.joint} has a source of "
+                                     f"its own")
+                if any(k not in self.kinect_source for k in d.weights):
+                    raise ValueError(f"layout {self.name}: derived {d.joint} needs a joint "
+                                     f"the layout has no source for")
+        object.__setattr__(self, "derived", derived)
 
     @property
     def n_joints(self) -> int:
@@ -98,7 +159,9 @@ def to_kinect_v2(layout: SkeletonLayout, points: np.ndarray,
         ``points_m`` ``(n, 25, 3)`` in metres, Kinect v2 camera space, NaN for a Kinect joint
         without counterpart; ``joint_state`` ``(n, 25)`` int8: from the confidence table where
         levels are given, else 2 (tracked) where the three coordinates are not NaN and 0 where
-        one is; 0 for a Kinect joint without counterpart.
+        one is; 0 for a Kinect joint without counterpart. A derived joint
+        (:attr:`SkeletonLayout.derived`) is its formula's point, state 1 (inferred), in the frames
+        where every input is tracked or inferred and finite; NaN, state 0, in the others.
     """
     points = np.asarray(points, dtype=np.float64)
     n = points.shape[0]
@@ -127,6 +190,14 @@ def to_kinect_v2(layout: SkeletonLayout, points: np.ndarray,
         # (an infinite value is then reported, never taken for a missing one).
         missing = np.isnan(points_m[:, has_source]).any(axis=2)
         state[:, has_source] = np.where(missing, TrackingState.NOT_TRACKED, TrackingState.TRACKED)
+    for derived in layout.derived:
+        inputs = [JOINT_INDEX[name] for name in derived.weights]
+        weights = np.array(list(derived.weights.values()))
+        known = (state[:, inputs] > TrackingState.NOT_TRACKED).all(axis=1) \
+            & np.isfinite(points_m[:, inputs]).all(axis=(1, 2))
+        j = JOINT_INDEX[derived.joint]
+        points_m[known, j] = np.einsum("k,nkc->nc", weights, points_m[known][:, inputs])
+        state[known, j] = TrackingState.INFERRED
     return points_m, state
 
 
@@ -139,7 +210,9 @@ KINECT_V2 = SkeletonLayout(name="Kinect v2", joints=KINECT_JOINTS,
                            kinect_source={name: name for name in KINECT_JOINTS})
 
 #: ExerciseCheck keeps node-kinect2 body records with JointType 0..19 only: it drops
-#: SpineShoulder (20) and the hand tips and thumbs (21..24) before storing them.
+#: SpineShoulder (20) and the hand tips and thumbs (21..24) before storing them. SpineShoulder,
+#: which the mapping needs, is derived (the default :data:`DERIVED_JOINTS`); the hand tips and
+#: thumbs, which nothing maps, stay missing.
 KINECT_V2_FIRST_20 = SkeletonLayout(name="Kinect v2 without SpineShoulder, hand tips, thumbs",
                                     joints=KINECT_JOINTS[:20],
                                     kinect_source={name: name for name in KINECT_JOINTS[:20]})

@@ -327,6 +327,16 @@ def _finite_or_none(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
+def inferred_points(session: Session) -> dict[str, int]:
+    """Kinect joint -> frames in which it is present but only inferred (state 1: by the sensor,
+    or estimated by the importer, as ExerciseCheck's SpineShoulder); joints never inferred are
+    left out."""
+    from .skeleton import KINECT_JOINTS
+
+    counts = np.count_nonzero(session.inferred & session.tracked, axis=0)
+    return {name: int(c) for name, c in zip(KINECT_JOINTS, counts, strict=True) if c}
+
+
 def summarize(session: Session, robot: Robot, config: Config, variant: str,
               mapping: MappingResult, simulation: SimulationResult,
               frames: FrameColumns) -> dict[str, Any]:
@@ -361,6 +371,8 @@ def summarize(session: Session, robot: Robot, config: Config, variant: str,
         "ill_conditioned_frames": int(np.count_nonzero(column(frames, "ill_conditioned",
                                                              bool))),
         "jump_limited_frames": int(np.count_nonzero(column(frames, "jump_limited", bool))),
+        "inferred_frames": int(np.count_nonzero(mapping.inferred.any(axis=1))),
+        "inferred_points": inferred_points(session),
         "duration_s": float(session.time_s[-1] - session.time_s[0]) if session.n_frames else 0.0,
         "mean_wbf": stat("wbf", np.mean),
         "mean_llf": stat("llf", np.mean),

@@ -795,6 +795,8 @@ def report_markdown(frames: pd.DataFrame, summary: Mapping[str, Any],
                ("frames with an ill-conditioned angle (blended)", "ill_conditioned_frames",
                 "g"),
                ("frames with a target held to the jump limit", "jump_limited_frames", "g"),
+               ("frames with an angle decided by an inferred Kinect point", "inferred_frames",
+                "g"),
                ("mean WBF", "mean_wbf", "f"), ("min WBF", "min_wbf", "f"),
                ("mean LLF", "mean_llf", "f"), ("min LLF", "min_llf", "f"),
                ("balancer steps with the COM outside the support polygon",
@@ -804,9 +806,13 @@ def report_markdown(frames: pd.DataFrame, summary: Mapping[str, Any],
                ("walks", "walks", "g"),
                ("mean \\|target - true\\| (rad)", "truth_mean_abs_error_rad", "e"),
                ("max \\|target - true\\| (rad)", "truth_max_abs_error_rad", "e")]
-    lines += _md_table(("figure", "value"),
-                       [(label, _fmt(summary.get(key), kind)) for label, key, kind in figures
-                        if key in summary])
+    rows = [(label, _fmt(summary.get(key), kind)) for label, key, kind in figures
+            if key in summary]
+    inferred = summary.get("inferred_points")
+    if isinstance(inferred, Mapping):
+        rows.append(("Kinect points only inferred (frames)", _fmt(", ".join(
+            f"{name} {count}" for name, count in inferred.items()) or "none")))
+    lines += _md_table(("figure", "value"), rows)
     lines += ["", "Timings (`mapping_us_per_frame`, the paper's 0.033 ms per frame in 7.1.1) "
               "are in `summary.json`; they vary from run to run and are left out here. "
               "Every figure and table below is over the evaluated frames: those before the "
