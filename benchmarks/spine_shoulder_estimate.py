@@ -10,8 +10,10 @@ Run: ``python benchmarks/spine_shoulder_estimate.py``. Recordings that lack Spin
    (state 2): the distance from Kinect's own SpineShoulder, cm, **leave one recording out** (the
    weights fitted on the other recordings, measured on this one), pooled over all frames: mean,
    95th percentile, maximum, and the weights fitted on all recordings.
-2. The shipped estimate (its rounded weights): the same distance per recording.
-3. GA-LVVJ through the estimate: every recording mapped (NAO, default configuration) once as it
+2. Where Kinect's SpineShoulder lies: its distance from the shoulders' midpoint, and its place
+   along the Neck->SpineMid line (t, from Neck) and off it.
+3. The shipped estimate (its rounded weights): the same distance per recording.
+4. GA-LVVJ through the estimate: every recording mapped (NAO, default configuration) once as it
    is and once with SpineShoulder replaced by the estimate, state 1 (inferred), as the importer
    writes it (``layouts.to_kinect_v2`` of a layout without SpineShoulder); the differences of the
    mapping's angles (``human_rad``, before the robot's limits) over the frames valid in both,
@@ -119,9 +121,23 @@ def main() -> None:
                           zip(joints, np.concatenate([[1 - w.sum()], w]), strict=True))
         print(f"| {label} | {stats(np.concatenate(held_out))} | {shown} |")
 
+    print("\n## Where Kinect's SpineShoulder lies (means over the tracked frames)\n")
+    print("| recording | from the shoulders' midpoint, cm | t along Neck->SpineMid | "
+          "off that line, cm |")
+    print("|---|---|---|---|")
+    for name, session in sessions.items():
+        p = tracked_frames(session, ("Neck", "SpineMid", "ShoulderLeft", "ShoulderRight"))
+        neck, mid = p[:, JOINT_INDEX["Neck"]], p[:, JOINT_INDEX["SpineMid"]]
+        middle = 0.5 * (p[:, JOINT_INDEX["ShoulderLeft"]] + p[:, JOINT_INDEX["ShoulderRight"]])
+        line = mid - neck
+        t = ((p[:, SS] - neck) * line).sum(axis=1) / (line * line).sum(axis=1)
+        off = p[:, SS] - neck - t[:, None] * line
+        print(f"| {name} | {error_cm(p, middle).mean():.2f} | {t.mean():.4f} | "
+              f"{100 * np.linalg.norm(off, axis=1).mean():.2f} |")
+
     derived = SPINE_SHOULDER_FROM_SPINE
     joints = tuple(derived.weights)
-    print(f"\n## The shipped estimate, {derived.weights!r} (cm)\n")
+    print(f"\n## The shipped estimate, {dict(derived.weights)} (cm)\n")
     print("| recording | mean | 95th percentile | max | frames |")
     print("|---|---|---|---|---|")
     pooled = []
