@@ -324,6 +324,26 @@ def test_malformed_csv(tmp_path, edit, message):
     assert message in import_error(_csv_with(tmp_path, edit))
 
 
+def test_positions_in_metres_are_refused(tmp_path):
+    """Some recorders convert to metres: read as the SDK's millimetres, the body would be a
+    thousand times too small. The fixtures' median |coordinate| is 175 mm; in metres, 0.175."""
+    data = json.loads(AZURE_JSON.read_text())
+    for frame in data["frames"]:
+        for body in frame["bodies"]:
+            body["joint_positions"] = [[None if v is None else v / 1000 for v in p]
+                                       for p in body["joint_positions"]]
+    message = ("joint coordinates look like metres, not millimetres (median |value| 0.175 < "
+               "20): Azure Kinect Body Tracking writes millimetres")
+    assert import_error(write_json(data, tmp_path / "m.json")).endswith(message)
+
+    def in_metres(rows):
+        for row in rows[1:]:
+            for k, name in enumerate(rows[0]):
+                if name.endswith(("_X", "_Y", "_Z")) and row[k]:
+                    row[k] = repr(float(row[k]) / 1000)
+    assert import_error(_csv_with(tmp_path, in_metres)).endswith(message)
+
+
 def test_csv_without_body_and_time_columns_needs_fps(tmp_path):
     path = _csv_with(tmp_path, lambda r: _drop_columns(r, {"BodyID", "Time"}) or r.pop(2))
     assert "no timestamps in the file (no time column)" in import_error(path)

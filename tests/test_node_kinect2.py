@@ -94,7 +94,7 @@ def test_frame_timestamps_are_milliseconds_and_exclude_fps(tmp_path):
     np.testing.assert_allclose(import_recording(path).time_s, 0.04 * np.arange(5), rtol=0,
                                atol=1e-12)
     assert import_error(path, fps=30).endswith(
-        "--fps 30.0: the recording has its own timestamps; leave out --fps")
+        "--fps 30.0: the recording has its own timestamps (timestamp, ms); leave out --fps")
     del data[2]["timestamp"]
     path = write_json(data, tmp_path / "t.json")
     assert import_error(path).endswith("frame 2: the body frame has no record_timestamp or "

@@ -948,7 +948,7 @@ def _row_times(times: list[tuple[str, float] | None], frame: np.ndarray, fps: fl
     have = [t is not None for t in times]
     if all(have):
         if fps is not None:
-            _no_fps(fps, "the recording has its own timestamps", path)
+            _no_fps(fps, f"the recording has its own timestamps ({times[0][0]}, ms)", path)
         stamps_ms = np.array([t[1] for t in times])
         return (stamps_ms - stamps_ms[0]) / KINECTRON_MS_PER_S, f"{times[0][0]} (ms)"
     if any(have):
@@ -1097,6 +1097,7 @@ def read_azure_json(path: str | Path, body: int | None = None, fps: float | None
         if body_id == chosen:
             points[f] = positions.T
     points_m, joint_state = to_kinect_v2(AZURE_KINECT, points)
+    _unit_checked(AZURE_KINECT, points_m, path)
     frame = _all_or_none(frame_ids, "frame_id", path)
     frame = np.arange(n, dtype=np.int64) if frame is None else frame
     stamp = _all_or_none(stamps, "timestamp_usec", path)
@@ -1110,6 +1111,28 @@ def read_azure_json(path: str | Path, body: int | None = None, fps: float | None
                         body_id=np.full(n, chosen, dtype=np.int64))
     return session_from_frame(table, path, where=lambda i: f"frame {i}",
                               error=ImportFormatError, time_column=time_column)
+
+
+#: A body in view of a depth sensor (0.5 m and more away) has a median |coordinate| of some
+#: tenths of a metre or more; converted from a tracker's unit, a median below this many metres
+#: means the file holds metres where the tracker writes a smaller unit.
+UNIT_MEDIAN_FLOOR_M = 0.02
+
+
+def _unit_checked(layout: SkeletonLayout, points_m: np.ndarray, path: Path) -> None:
+    """Refuse a recording of a tracker that writes millimetres (or another unit below the metre)
+    whose values are metres: converted, its body would be a thousand times too small."""
+    values = np.abs(points_m[np.isfinite(points_m)])
+    if layout.metres_per_unit >= 1.0 or values.size == 0:
+        return
+    median = float(np.median(values)) / layout.metres_per_unit
+    if median < UNIT_MEDIAN_FLOOR_M / layout.metres_per_unit:
+        unit = ("millimetres" if layout.metres_per_unit == 0.001
+                else f"units of {layout.metres_per_unit:g} m")
+        raise ImportFormatError(
+            f"joint coordinates look like metres, not {unit} (median |value| {median:.4g} < "
+            f"{UNIT_MEDIAN_FLOOR_M / layout.metres_per_unit:g}): {layout.name} writes {unit}",
+            path=path)
 
 
 def _optional_whole(item: dict, name: str, where: str, path: Path, high: int) -> int | None:
@@ -1275,6 +1298,7 @@ def read_azure_csv(path: str | Path, body: int | None = None,
     tracked = [int(counted[ids == b].sum()) for b in present]
     chosen = present[choose_body(present, tracked, body, path, "body id")]
     rows = np.flatnonzero(ids == chosen)
+    _unit_checked(layout, points_m[rows], path)
 
     if frame_column is not None:
         frame = _integer_columns(raw, [frame_column], *args, limit=FRAME_LIMIT)[rows, 0]
