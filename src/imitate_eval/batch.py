@@ -77,7 +77,7 @@ LEADING_COLUMNS = ("session", "variant", "status", "path", "content_hash", "file
 TIMING_COLUMNS = (*pipeline.TIMING_KEYS, "read_ms", "pipeline_ms", "row_ms", "write_ms",
                   "session_ms", "session_cpu_ms", "worker")
 #: summary.json entries that are not figures of the row (kept elsewhere or as keys).
-_SUMMARY_SKIPPED = ("session", "variant", "robot", "settings", "versions")
+_SUMMARY_SKIPPED = ("session", "variant", "robot", "settings", "versions", "joint_roles")
 
 #: An interrupted run loses at most the sessions finished since the last write of
 #: sessions.parquet: rewritten after at least this many seconds, and never more often than
@@ -352,7 +352,7 @@ def result_row(result) -> dict[str, Any]:
                                 ("truth", TRUTH_ERROR_COLUMNS, truth_error_rows(frames))):
         # The tables' rows as tuples (a DataFrame of them costs ~5 ms), column by column.
         for k, column in enumerate(names):
-            if column != "joint":
+            if column not in ("joint", "role"):
                 row.update({f"{prefix}_{values[0]}_{column}": values[k] for values in rows})
     return row
 
