@@ -21,14 +21,12 @@ robot ``Robot.canonical`` says which of its joints plays each part and with whic
 from __future__ import annotations
 
 import contextlib
-import importlib.metadata
-import importlib.resources
 import os
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +35,15 @@ import pinocchio as pin
 from .errors import RobotModelError
 from .mapping import CANONICAL_JOINTS
 from .qp_kernels import integrate_configuration
-
-PRESETS = ("nao", "romeo")
+from .robot_description import (
+    PRESETS,
+    RobotDescription,
+    aldebaran_description,
+    check_roles,
+    preset_description,
+    preset_error,
+    read_description,
+)
 
 _LOCAL_WORLD_ALIGNED = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -51,140 +56,53 @@ KEYPOINT_NAMES = ("LShoulder", "LElbow", "LWrist", "RShoulder", "RElbow", "RWris
 LINK_NAMES = ("Torso", "LUpperArm", "LLowerArm", "LThigh", "LTibia",
               "RUpperArm", "RLowerArm", "RThigh", "RTibia", "Head")
 
-#: The Head keypoint sits this far above the HeadPitch joint along the head's z axis (m).
+#: The Head keypoint sits this far above the last head joint along the head's z axis (m).
 HEAD_POINT_ABOVE_HEAD_PITCH_M = 0.08
 
-# Keypoint -> canonical joint whose centre it is (None: the sole frame of that side).
-# NAO's ElbowYaw/ElbowRoll, WristYaw and the three hip joints each share one centre.
-_KEYPOINT_JOINTS = {
-    "LShoulder": "LShoulderPitch", "LElbow": "LElbowRoll", "LWrist": "LWristYaw",
-    "RShoulder": "RShoulderPitch", "RElbow": "RElbowRoll", "RWrist": "RWristYaw",
-    "LHip": "LHipPitch", "LKnee": "LKneePitch", "LAnkle": "LAnklePitch",
-    "RHip": "RHipPitch", "RKnee": "RKneePitch", "RAnkle": "RAnklePitch",
-    "Neck": "HeadYaw", "Head": "HeadPitch", "LSole": None, "RSole": None,
-}
-
-# Link -> the canonical joint that moves it (the link is that joint's child). The torso is the
-# parent link of the shoulders.
-_LINK_JOINTS = {
-    "LUpperArm": "LShoulderRoll", "LLowerArm": "LElbowRoll", "LThigh": "LHipPitch",
-    "LTibia": "LKneePitch", "RUpperArm": "RShoulderRoll", "RLowerArm": "RElbowRoll",
-    "RThigh": "RHipPitch", "RTibia": "RKneePitch", "Head": "HeadPitch",
-}
-_TORSO_CHILD_JOINT = "LShoulderPitch"
-
-_REQUIRED_CANONICAL = tuple(sorted({j for j in _KEYPOINT_JOINTS.values() if j}
-                                   | set(_LINK_JOINTS.values()) | {_TORSO_CHILD_JOINT}))
-
-_SOLE_LINKS = {"left": "l_sole", "right": "r_sole"}
+#: Link frames used only as the mother frame of others (the LLF's): the thighs' (the pelvis,
+#: which a waist turns apart from the torso).
+MOTHER_LINK_NAMES = ("Pelvis",)
 
 Rectangle = tuple[float, float, float, float]
 
 
-@dataclass(frozen=True)
-class _Preset:
-    """What a preset adds to its URDF: joint correspondence and support rectangles."""
-
-    canonical: dict[str, tuple[str, float, float]] | None = None  # None: identity by name
-    support: dict[str, dict[str, Rectangle]] = field(default_factory=dict)
-
-
-# NAO support rectangles in the sole frame (x toe > 0, y left > 0), facts sheet §3.3:
-# "fsr" = option A, the axis-aligned rectangle inside the four FSRs (Aldebaran FSR page);
-# "sole" = option C, the sole outline (B-Human's measured RobotDimensions).
-_NAO = _Preset(support={
-    "fsr": {"left": (-0.02965, 0.07025, -0.0191, 0.0299),
-            "right": (-0.02965, 0.07025, -0.0299, 0.0191)},
-    "sole": {"left": (-0.050, 0.110, -0.03878, 0.05002),
-             "right": (-0.050, 0.110, -0.05002, 0.03878)},
-})
-
-# Romeo (example-robot-data romeo.urdf, zero posture: arms forward, legs straight, like NAO).
-# Its joints named after the motion they make in the arm's own frame differ from NAO's names:
-# Romeo's ShoulderYaw (about z) is NAO's ShoulderRoll, its ElbowRoll (about the upper-arm x axis)
-# is NAO's ElbowYaw, its ElbowYaw (about z) is NAO's ElbowRoll, its WristRoll (about the forearm)
-# is NAO's WristYaw. Every axis points the same way as NAO's at the zero posture and the ranges
-# have NAO's signs (e.g. LElbowYaw -1.57..0 bends like NAO's LElbowRoll), so all signs are +1.
-# Only the shoulder differs: at the zero posture Romeo's ShoulderPitch axis is 26.5 deg and its
-# ShoulderYaw axis 10 deg away from NAO's (tilted URDF origins), so ShoulderPitch = pi/2 points
-# Romeo's upper arm about 11 deg off straight down: the arm correspondence is approximate.
-# Romeo's HipYaw is a pure yaw with no NAO counterpart (NAO's HipYawPitch turns about a 45 deg
-# axis), so LHipYawPitch is not mapped; Romeo's TrunkYaw, HeadPitch, HeadRoll, WristYaw and
-# WristPitch have no NAO counterpart either and stay where the caller puts them.
-# The head: NAO's HeadPitch sits at the neck, like Romeo's NeckPitch, hence that choice.
-_ROMEO_CANONICAL = {
-    "HeadYaw": ("NeckYaw", 1.0, 0.0), "HeadPitch": ("NeckPitch", 1.0, 0.0),
-    **{f"{s}{c}": (f"{s}{r}", 1.0, 0.0) for s in "LR" for c, r in (
-        ("ShoulderPitch", "ShoulderPitch"), ("ShoulderRoll", "ShoulderYaw"),
-        ("ElbowYaw", "ElbowRoll"), ("ElbowRoll", "ElbowYaw"), ("WristYaw", "WristRoll"),
-        ("Hand", "Hand"), ("HipRoll", "HipRoll"), ("HipPitch", "HipPitch"),
-        ("KneePitch", "KneePitch"), ("AnklePitch", "AnklePitch"),
-        ("AnkleRoll", "AnkleRoll"))},
-}
-# Romeo's sole: the bounding box of the collision-mesh vertices (LAnkleRoll.dae) lying within
-# 2 mm of the sole plane, in the sole frame (which is 0.0684 m straight below the ankle).
-# Romeo's URDF has only four FSR frames per foot (two at the toe, one at the heel centre, one in
-# the middle), which outline no usable rectangle; "fsr" is therefore this sole rectangle shrunk
-# by 10 mm on every side (a documented guess).
-_ROMEO = _Preset(canonical=_ROMEO_CANONICAL, support={
-    "sole": {"left": (-0.0735, 0.1172, -0.0488, 0.0618),
-             "right": (-0.0735, 0.1172, -0.0618, 0.0488)},
-    "fsr": {"left": (-0.0635, 0.1072, -0.0388, 0.0518),
-            "right": (-0.0635, 0.1072, -0.0518, 0.0388)},
-})
-
-
-def _preset_error(what: str) -> RobotModelError:
-    return RobotModelError(f"{what}; --robot takes a preset ({', '.join(PRESETS)}) or the path "
-                           f"of a URDF file whose joints use Aldebaran names")
-
-
-def _nao_urdf() -> tuple[Path, str]:
-    resource = importlib.resources.files("imitate_eval.robots") / "nao_h25_v5.urdf"
-    return Path(str(resource)), resource.read_text(encoding="utf-8")
-
-
-def _romeo_urdf() -> tuple[Path, str]:
-    suffix = "romeo_description/urdf/romeo.urdf"
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError:
-        raise RobotModelError("robot preset 'romeo' needs the example-robot-data package "
-                              "(pip install example-robot-data)") from None
-    for entry in dist.files or ():
-        if str(entry).replace("\\", "/").endswith(suffix):
-            path = Path(str(dist.locate_file(entry)))
-            try:
-                return path, path.read_text(encoding="utf-8")
-            except OSError as exc:
-                raise RobotModelError(f"cannot read the Romeo URDF: {exc}", path=path) from None
-    raise RobotModelError(f"example-robot-data {dist.version} has no {suffix}")
-
-
 def load_robot(name_or_path: str | Path) -> Robot:
-    """The robot of a preset name ("nao", "romeo") or of a URDF file.
+    """The robot of a preset name (:data:`PRESETS`), a robot description file (``.toml``) or a
+    URDF file.
 
-    A URDF must name its joints as Aldebaran does (the canonical names of
-    :data:`CANONICAL_JOINTS` that it has are mapped one to one) and have ``l_sole`` and
-    ``r_sole`` links; see ``docs/robots.md``. Raises :class:`RobotModelError` if the name is not
-    a preset and not a readable URDF, or if the URDF lacks what the pipeline needs.
+    A preset or a description names its URDF and says which joint plays each role
+    (:mod:`imitate_eval.robot_description`, ``docs/robots.md``). A bare URDF must name its joints
+    as Aldebaran does (each joint named after a role plays it) and have ``l_sole`` and ``r_sole``
+    links. Raises :class:`RobotModelError` if the name is not a preset and not a readable file,
+    or if the robot lacks what the pipeline needs (naming what is missing).
     """
     text = str(name_or_path)
     key = text.strip().lower()
     if not isinstance(name_or_path, Path) and key in PRESETS:
-        if key == "nao":
-            path, xml = _nao_urdf()
-            return Robot("nao", path, xml, _NAO)
-        path, xml = _romeo_urdf()
-        return Robot("romeo", path, xml, _ROMEO)
+        return Robot(preset_description(key))
     path = Path(name_or_path)
     if not path.is_file():
-        raise _preset_error(f"unknown robot {text!r} (not a preset and no such file)")
+        raise preset_error(f"unknown robot {text!r} (not a preset and no such file)")
+    if path.suffix.lower() == ".toml":
+        return Robot(read_description(path))
+    xml = _read_text(path)
+    facts = _read_urdf_facts(xml, path)
+    return Robot(aldebaran_description(path, set(facts.parent_link)), xml)
+
+
+def _read_text(path: Path) -> str:
     try:
-        xml = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotModelError(f"cannot read the URDF: {exc}", path=path) from None
-    return Robot(path.stem, path, xml, _Preset())
+
+
+def _ancestors(model: pin.Model, joint: str) -> list[int]:
+    out, j = [], model.getJointId(joint)
+    while j > 0:
+        out.append(j)
+        j = model.parents[j]
+    return out
 
 
 def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
@@ -208,6 +126,7 @@ class _UrdfFacts:
     parent_link: dict[str, str]                  # joint -> parent link
     child_link: dict[str, str]                   # joint -> child link
     sole_boxes: dict[str, Rectangle]             # sole link -> (x_min, x_max, y_min, y_max)
+    links: tuple[str, ...] = ()                  # every link, in file order
 
 
 class _CapturedText:
@@ -236,7 +155,8 @@ def _captured_stderr():
             captured.data = sink.read()
 
 
-def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
+def _read_urdf_facts(xml: str, path: Path, sole_links: tuple[str, ...] = ("l_sole", "r_sole")
+                     ) -> _UrdfFacts:
     try:
         root = ET.fromstring(xml)
     except ET.ParseError as exc:
@@ -259,7 +179,7 @@ def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
                                float(tag.get("offset", "0")))
         sole_boxes = {}
         for link in root.iter("link"):
-            if link.get("name") not in _SOLE_LINKS.values():
+            if link.get("name") not in sole_links:
                 continue
             corners = []
             for collision in link.iter("collision"):
@@ -279,7 +199,33 @@ def _read_urdf_facts(xml: str, path: Path) -> _UrdfFacts:
                                                 float(pts[:, 1].min()), float(pts[:, 1].max()))
     except (ValueError, TypeError) as exc:
         raise RobotModelError(f"malformed URDF value: {exc}", path=path) from None
-    return _UrdfFacts(mimic, parent_link, child_link, sole_boxes)
+    links = tuple(link.get("name") for link in root.iter("link") if link.get("name"))
+    return _UrdfFacts(mimic, parent_link, child_link, sole_boxes, links)
+
+
+def _with_sole_frames(xml: str, description: RobotDescription, facts: _UrdfFacts,
+                      path: Path) -> str:
+    """The URDF text with a fixed link for every sole the description places below a link
+    (``[soles] left = { link = ..., xyz = [...] }``), so that each sole is a link of its own."""
+    added = [(spec.frame, spec.link, spec.xyz) for spec in description.soles.values()
+             if spec.xyz is not None]
+    if not added:
+        return xml
+    root = ET.fromstring(xml)
+    for frame, link, xyz in added:
+        if link not in facts.links:
+            raise RobotModelError(f"[soles]: the URDF has no link {link!r} to put the sole "
+                                  f"frame {frame} under", path=description.source or path)
+        if frame in facts.links:
+            raise RobotModelError(f"[soles]: the URDF already has a link {frame!r}; name the "
+                                  f"sole frame otherwise (name = ...)",
+                                  path=description.source or path)
+        ET.SubElement(root, "link", {"name": frame})
+        joint = ET.SubElement(root, "joint", {"name": f"{frame}_fixed", "type": "fixed"})
+        ET.SubElement(joint, "parent", {"link": link})
+        ET.SubElement(joint, "child", {"link": frame})
+        ET.SubElement(joint, "origin", {"xyz": " ".join(repr(v) for v in xyz), "rpy": "0 0 0"})
+    return ET.tostring(root, encoding="unicode")
 
 
 class Robot:
@@ -296,10 +242,15 @@ class Robot:
     :meth:`update` computes everything for one configuration; the getters read that cache.
     """
 
-    def __init__(self, name: str, urdf_path: Path, xml: str, preset: _Preset) -> None:
-        self.name = name
-        self.urdf_path = Path(urdf_path)
-        facts = _read_urdf_facts(xml, self.urdf_path)
+    def __init__(self, description: RobotDescription, xml: str | None = None) -> None:
+        self.description = description
+        self.name = description.name
+        self.urdf_path = Path(description.urdf_path)
+        if xml is None:
+            xml = _read_text(self.urdf_path)
+        sole_links = tuple(spec.frame for spec in description.soles.values())
+        facts = _read_urdf_facts(xml, self.urdf_path, sole_links)
+        xml = _with_sole_frames(xml, description, facts, self.urdf_path)
         with _captured_stderr() as parser_messages:
             try:
                 model = pin.buildModelFromXML(xml, pin.JointModelFreeFlyer())
@@ -315,7 +266,8 @@ class Robot:
             raise RobotModelError(f"Pinocchio cannot build the URDF: {message}",
                                   path=self.urdf_path)
         self._build_coordinates(model, facts)
-        self._build_canonical(preset)
+        self._build_canonical(description)
+        self._build_structure(model)
         self._add_pipeline_frames(model, facts)
         self.model = model
         self._data = model.createData()
@@ -323,7 +275,7 @@ class Robot:
         self._frame_ids: dict[str, int] = {}
         self._jacobian_rows: dict[int, np.ndarray] = {}
         self._frame_id_tuples: dict[tuple[str, ...], tuple[int, ...]] = {}
-        self._build_support(preset)
+        self._build_support(description)
         self.update(self.configuration(self.initial_joint_angles()))
 
     # ----------------------------------------------------------------------------- building
@@ -385,79 +337,123 @@ class Robot:
             raise self._fail(f"joint {independent[bad[0]]}: lower limit above upper limit")
         self._sole_boxes = facts.sole_boxes
 
-    def _build_canonical(self, preset: _Preset) -> None:
-        if preset.canonical is None:
-            canonical = {c: (c, 1.0, 0.0) for c in CANONICAL_JOINTS if c in self.joint_index}
-        else:
-            canonical = dict(preset.canonical)
-        for c, (joint, _, _) in canonical.items():
+    def _build_canonical(self, description: RobotDescription) -> None:
+        source = description.source or self.urdf_path
+        for role, joint in description.roles.items():
             if joint not in self.joint_index:
-                raise self._fail(f"canonical joint {c} maps to {joint!r}, which is not an "
-                                 f"independent joint of the model")
-        missing = [c for c in _REQUIRED_CANONICAL if c not in canonical]
-        if missing:
-            raise self._fail(f"the URDF lacks the joints {', '.join(missing)} (Aldebaran names "
-                             f"are required for the keypoints and link frames)")
+                what = ("a mimic joint" if joint in self.mimic else "not a joint of the URDF")
+                raise RobotModelError(f"[roles] {role} = {joint!r}: {what} (roles need "
+                                      f"independent revolute joints)", path=source)
+        check_roles(description.roles, source, described=description.source is not None)
+        #: role -> robot joint, every role the description gives.
+        self.roles = dict(description.roles)
+        #: robot joint -> role.
+        self.joint_roles = description.joint_roles()
+        canonical = {c: (description.roles[c], 1.0, 0.0) for c in CANONICAL_JOINTS
+                     if c in description.roles}
         self.canonical = canonical
         self._canonical_zero = np.zeros(self.n_joints)
         for joint, _, offset in canonical.values():
             self._canonical_zero[self.joint_index[joint]] = offset
 
+    def _build_structure(self, model: pin.Model) -> None:
+        """The limbs' chains, axes and link directions (:func:`imitate_eval.limbs.analyse`)."""
+        from .limbs import analyse
+        from .robot_description import ROLE_INDEX
+
+        limits = {j: (float(lo), float(hi)) for j, lo, hi in zip(
+            self.joint_names, self.lower_rad, self.upper_rad, strict=True)}
+        self.structure = analyse(model, self._expand(self.configuration(self._canonical_zero)),
+                                 self.roles, limits, self.description.source or self.urdf_path)
+        #: Link name -> the link's direction in its own frame (the similarity's link vector).
+        self.link_axes = dict(self.structure.link_axes)
+        initial = self._canonical_zero.copy()
+        signs = dict(zip(("HeadYaw", "HeadPitch"), self.structure.head_signs, strict=True))
+        for role, joint in self.roles.items():
+            initial[self.joint_index[joint]] = (self.structure.initial_roles[ROLE_INDEX[role]]
+                                                * signs.get(role, 1.0))
+        self._initial_angles = initial
+
     def _add_pipeline_frames(self, model: pin.Model, facts: _UrdfFacts) -> None:
         """Add the keypoint and link frames; all are fixed to existing joints."""
-        for side, link in _SOLE_LINKS.items():
+        self.sole_frames = {side: spec.frame for side, spec in self.description.soles.items()}
+        for side, link in self.sole_frames.items():
             if not model.existFrame(link, pin.FrameType.BODY):
-                raise self._fail(f"the URDF has no {link} link (the {side} sole frame)")
-        self.sole_frames = dict(_SOLE_LINKS)
+                raise RobotModelError(f"the URDF has no {link} link (the {side} sole frame; "
+                                      f"[soles] in the description)",
+                                      path=self.description.source or self.urdf_path)
         data = model.createData()
         q0 = self._expand(self.configuration(self._canonical_zero))
         pin.framesForwardKinematics(model, data, q0)
+        structure = self.structure
 
         def body_frame(link: str) -> int:
             if link is None or not model.existFrame(link, pin.FrameType.BODY):
                 raise self._fail(f"link {link!r} has no frame in the model")
             return model.getFrameId(link, pin.FrameType.BODY)
 
-        torso_link = facts.parent_link[self.canonical[_TORSO_CHILD_JOINT][0]]
-        R_torso = data.oMf[body_frame(torso_link)].rotation.copy()
-        links = {"Torso": torso_link}
-        links.update({k: facts.child_link[self.canonical[c][0]] for k, c in _LINK_JOINTS.items()})
-
+        # Every link frame is parallel to the body frame (x forward, y left, z up) at the zero
+        # posture, as NAO's own link frames are to its torso.
+        R_body = structure.body_rotation
         self.link_frames = {}
         link_frame_ids = {}
-        for link_name in LINK_NAMES:
-            fid = body_frame(links[link_name])
+        for link_name in LINK_NAMES + MOTHER_LINK_NAMES:
+            joint = self.roles[structure.link_roles[link_name]]
+            parent = structure.link_is_parent.get(link_name, False)
+            fid = body_frame((facts.parent_link if parent else facts.child_link)[joint])
             body = model.frames[fid]
-            # Rotate so that the frame is parallel to the torso at the canonical zero posture.
-            R_fix = data.oMf[fid].rotation.T @ R_torso
+            R_fix = data.oMf[fid].rotation.T @ R_body
             placement = body.placement * pin.SE3(R_fix, np.zeros(3))
             frame_name = f"link_{link_name}"
             link_frame_ids[link_name] = model.addFrame(
                 pin.Frame(frame_name, body.parentJoint, fid, placement, pin.FrameType.OP_FRAME))
-            self.link_frames[link_name] = frame_name
+            if link_name in LINK_NAMES:
+                self.link_frames[link_name] = frame_name
+
+        def at_joint(name: str, joint: str, offset: np.ndarray) -> int:
+            jid = model.getJointId(joint)
+            return model.addFrame(pin.Frame(
+                f"keypoint_{name}", jid, model.getFrameId(joint, pin.FrameType.JOINT),
+                pin.SE3(np.eye(3), offset), pin.FrameType.OP_FRAME))
 
         self.keypoint_names = KEYPOINT_NAMES
-        keypoint_ids = []
-        for kp in KEYPOINT_NAMES:
-            joint = _KEYPOINT_JOINTS[kp]
-            if joint is None:
-                side = "left" if kp[0] == "L" else "right"
-                keypoint_ids.append(body_frame(_SOLE_LINKS[side]))
-                continue
-            jid = model.getJointId(self.canonical[joint][0])
-            offset = np.zeros(3)
-            if kp == "Head":
-                head = model.frames[link_frame_ids["Head"]]
-                offset = head.placement.rotation @ np.array(
-                    [0.0, 0.0, HEAD_POINT_ABOVE_HEAD_PITCH_M])
-            joint_frame = model.getFrameId(self.canonical[joint][0], pin.FrameType.JOINT)
-            keypoint_ids.append(model.addFrame(pin.Frame(
-                f"keypoint_{kp}", jid, joint_frame, pin.SE3(np.eye(3), offset),
-                pin.FrameType.OP_FRAME)))
-        self._keypoint_ids = tuple(keypoint_ids)
+        keypoint_ids = {}
+        for limb in structure.limbs:
+            ends = ("Shoulder", "Elbow", "Wrist") if limb.kind == "arm" else ("Hip", "Knee",
+                                                                              "Ankle")
+            joints = (self.roles[limb.pair[1]], self.roles[limb.bend], limb.distal_joint)
+            for end, joint in zip(ends, joints, strict=True):
+                keypoint_ids[f"{limb.side}{end}"] = at_joint(f"{limb.side}{end}", joint,
+                                                             np.zeros(3))
+        for side in ("left", "right"):
+            keypoint_ids[f"{side[0].upper()}Sole"] = body_frame(self.sole_frames[side])
+        above = np.array([0.0, 0.0, HEAD_POINT_ABOVE_HEAD_PITCH_M])
+        head_joints = [self.roles[r] for r in structure.head if r is not None]
+        head = model.frames[link_frame_ids["Head"]]
+        if head_joints:
+            neck_joint = min(head_joints, key=lambda j: len(_ancestors(model, j)))
+            keypoint_ids["Neck"] = at_joint("Neck", neck_joint, np.zeros(3))
+            last = self.roles[structure.link_roles["Head"]]
+            keypoint_ids["Head"] = at_joint("Head", last, head.placement.rotation @ above)
+        else:
+            # A fixed head: the neck between the shoulders, on the torso.
+            torso = model.frames[link_frame_ids["Torso"]]
+            jid = torso.parentJoint
+            oMj = data.oMi[jid]
+            left, right = (data.oMi[model.getJointId(self.roles[f"{s}ShoulderRoll"])].translation
+                           for s in "LR")
+            shoulders = 0.5 * (left + right)
+            neck = oMj.inverse() * pin.SE3(np.eye(3), shoulders)
+            for name, offset in (("Neck", np.zeros(3)), ("Head", R_body @ above)):
+                keypoint_ids[name] = model.addFrame(pin.Frame(
+                    f"keypoint_{name}", jid, torso.parentFrame,
+                    pin.SE3(np.eye(3), neck.translation + oMj.rotation.T @ offset),
+                    pin.FrameType.OP_FRAME))
+        self._keypoint_ids = tuple(keypoint_ids[k] for k in KEYPOINT_NAMES)
         self._link_frame_ids = tuple(link_frame_ids[k] for k in LINK_NAMES)
+        self._mother_frame_ids = tuple(link_frame_ids[k] for k in MOTHER_LINK_NAMES)
 
-    def _build_support(self, preset: _Preset) -> None:
+    def _build_support(self, description: RobotDescription) -> None:
         """Support rectangles per polygon kind and side, in the sole frame."""
         model, data = self.model, self._batch_data
         support: dict[str, dict[str, Rectangle]] = {"fsr": {}, "sole": {}}
@@ -477,7 +473,7 @@ class Robot:
                                         float(xy[:, 1].min()), float(xy[:, 1].max()))
             if link in self._sole_boxes:
                 support["sole"][side] = self._sole_boxes[link]
-        for kind, sides in preset.support.items():
+        for kind, sides in description.support.items():
             support[kind].update(sides)
         for side in self.sole_frames:
             have = [k for k in ("fsr", "sole") if side in support[k]]
@@ -518,16 +514,12 @@ class Robot:
         return q
 
     def initial_joint_angles(self) -> np.ndarray:
-        """The paper's initial posture (Section 3.2): ShoulderPitch = pi/2, everything else 0.
-
-        In canonical angles, mapped to this robot, then clipped into the joint limits (NAO's
-        elbow roll cannot be 0: it stops at +-0.0349 rad). Shape (n_joints,), rad.
+        """The paper's initial posture (Section 3.2): arms and legs pointing down, every twist
+        0 (on NAO: ShoulderPitch = pi/2, everything else 0), in this robot's own angles
+        (:mod:`imitate_eval.limbs`), clipped into the joint limits (NAO's elbow roll cannot be
+        0: it stops at +-0.0349 rad). Shape (n_joints,), rad.
         """
-        values = {c: 0.0 for c in self.canonical}
-        for c in ("LShoulderPitch", "RShoulderPitch"):
-            if c in values:
-                values[c] = np.pi / 2
-        return np.clip(self.canonical_to_joint_angles(values), self.lower_rad, self.upper_rad)
+        return np.clip(self._initial_angles, self.lower_rad, self.upper_rad)
 
     def canonical_to_joint_angles(self, canonical_angles: Mapping[str, float | np.ndarray],
                                   base: np.ndarray | None = None) -> np.ndarray:
@@ -738,10 +730,14 @@ class Robot:
         """(n, nq) configurations -> (n, len(keypoint_names), 3) world keypoints, m."""
         return self._batch(q_batch, self._keypoint_ids, rotations=False)
 
-    def link_rotations_batch(self, q_batch: np.ndarray) -> dict[str, np.ndarray]:
-        """(n, nq) configurations -> link name -> (n, 3, 3) rotation of its frame to the world."""
-        rotations = self._batch(q_batch, self._link_frame_ids, rotations=True)
-        return {link: rotations[:, k] for k, link in enumerate(LINK_NAMES)}
+    def link_rotations_batch(self, q_batch: np.ndarray,
+                             mothers: bool = False) -> dict[str, np.ndarray]:
+        """(n, nq) configurations -> link name (:data:`LINK_NAMES`, with ``mothers`` also
+        :data:`MOTHER_LINK_NAMES`) -> (n, 3, 3) rotation of its frame to the world."""
+        names = LINK_NAMES + (MOTHER_LINK_NAMES if mothers else ())
+        ids = self._link_frame_ids + (self._mother_frame_ids if mothers else ())
+        rotations = self._batch(q_batch, ids, rotations=True)
+        return {link: rotations[:, k] for k, link in enumerate(names)}
 
     def link_rotations_and_sole_poses_batch(
             self, q_batch: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -749,10 +745,12 @@ class Robot:
         pass per configuration (the similarity evaluation needs both): link rotations, then the
         left and right soles' rotations ``(n, 2, 3, 3)`` and origins ``(n, 2, 3)``, world."""
         soles = tuple(self.model.getFrameId(self.sole_frames[side]) for side in ("left", "right"))
-        rotations, origins = self._batch(q_batch, self._link_frame_ids + soles, rotations=True,
-                                         translations=True)
-        n_links = len(LINK_NAMES)
-        links = {link: rotations[:, k] for k, link in enumerate(LINK_NAMES)}
+        rotations, origins = self._batch(
+            q_batch, self._link_frame_ids + self._mother_frame_ids + soles, rotations=True,
+            translations=True)
+        names = LINK_NAMES + MOTHER_LINK_NAMES
+        n_links = len(names)
+        links = {link: rotations[:, k] for k, link in enumerate(names)}
         return links, rotations[:, n_links:], origins[:, n_links:]
 
     # ------------------------------------------------------------------------------- misc
