@@ -143,7 +143,7 @@ def import_recording(path: str | Path, body: int | None = None,
     if kind not in (".skeleton", ".json", ".csv", ".csv.gz", ".parquet"):
         raise ImportFormatError(
             f"unsupported recording type {''.join(path.suffixes) or '(no suffix)'!r}; expected "
-            f"a .skeleton, .json, .csv or .csv.gz recording", path=path)
+            f"a .skeleton, .json, .csv, .csv.gz or .parquet recording", path=path)
     check_input_file(path, ImportFormatError)
     fmt = detect_format(path)
     if fmt in SESSION_FORMATS:
