@@ -275,13 +275,17 @@ def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
             stamps.append(time.process_time())
             similarity = evaluate_similarity(robot, sim.q, levelled.points_m, rules)
             stamps.append(time.process_time())
-            columns = pipeline.frame_columns(session, mapping, plan, sim, similarity)
+            truth, truth_owner = pipeline.robot_truth(session, robot)
+            columns = pipeline.frame_columns(session, mapping, plan, sim, similarity, truth)
             columns["evaluated"] = pipeline.evaluated_frames(columns, config.evaluation)
             columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q,
                                                            similarity.sole_poses))
             stamps.append(time.process_time())
             summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, columns)
             summary["floor"] = floor.describe()
+            summary["joint_roles"] = pipeline.joint_roles(robot, mapping.joint_names)
+            if session.truth_rad:
+                summary["truth_robot"] = truth_owner
             stamps.append(time.process_time())
             result_row(pipeline.RunResult(session, robot, config, "galvvj", mapping, plan, sim,
                                           similarity, None, summary, floor, levelled, columns))

@@ -142,7 +142,7 @@ def import_recording(path: str | Path, body: int | None = None,
     if kind not in (".skeleton", ".json", ".csv", ".csv.gz", ".parquet"):
         raise ImportFormatError(
             f"unsupported recording type {''.join(path.suffixes) or '(no suffix)'!r}; expected "
-            f"a .skeleton, .json, .csv or .csv.gz recording", path=path)
+            f"a .skeleton, .json, .csv, .csv.gz or .parquet recording", path=path)
     check_input_file(path, ImportFormatError)
     fmt = detect_format(path)
     if fmt in SESSION_FORMATS:
@@ -837,9 +837,11 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
     keys = [_body_key(f, record, path) for f, record in records]
     _no_body_twice([f for f, _ in records], keys, "trackingId", path)
     present = list(dict.fromkeys(keys))
-    points = [_node_kinect2_points(f, record, path) for f, record in records]
-    tracked = [sum(int(np.isfinite(p).all(axis=1).sum())
-                   for p, k in zip(points, keys, strict=True) if k == b) for b in present]
+    points, states = zip(*(_node_kinect2_points(f, record, path) for f, record in records),
+                         strict=True) if records else ((), ())
+    # joints read with coordinates (an estimated SpineShoulder, state 1, does not count)
+    tracked = [sum(int((s == TrackingState.TRACKED).sum())
+                   for s, k in zip(states, keys, strict=True) if k == b) for b in present]
     chosen = present[choose_body(present, tracked, body, path, "trackingId")]
     mine = [i for i, k in enumerate(keys) if k == chosen]
 
@@ -852,15 +854,18 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
         n = len(frames)
         frame = np.arange(n, dtype=np.int64)
         points_m = np.full((n, N_JOINTS, 3), np.nan)
+        joint_state = np.zeros((n, N_JOINTS), dtype=np.int8)
         hands = np.full((n, 2), float(HandState.NOT_TRACKED))
         for i in mine:
             points_m[records[i][0]] = points[i]
+            joint_state[records[i][0]] = states[i]
             hands[records[i][0]] = hands_of(i)
         times = frame_times
         what = "body frame"
     else:
         frame = np.array([records[i][0] for i in mine], dtype=np.int64)
         points_m = np.stack([points[i] for i in mine])
+        joint_state = np.stack([states[i] for i in mine])
         hands = np.array([hands_of(i) for i in mine])
         times = [_time_ms(records[i][1], records[i][0], path) for i in mine]
         what = "body record"
@@ -869,7 +874,7 @@ def read_node_kinect2(path: str | Path, body: int | None = None, fps: float | No
     if any(plane is not None for plane in floors):
         planes = np.array([np.full(4, np.nan) if plane is None else plane for plane in floors])
         extra = dict(zip(FLOOR_COLUMNS, planes.T, strict=True))
-    table = _wide_table(points_m, frame=frame, time_s=time_s,
+    table = _wide_table(points_m, joint_state, frame=frame, time_s=time_s,
                         **dict(zip(HAND_COLUMNS, hands.T, strict=True)),
                         body_id=np.full(len(frame), chosen, dtype=np.int64), **extra)
     return session_from_frame(table, path, where=lambda i: f"frame {frame[i]}",
@@ -973,7 +978,7 @@ def _row_times(times: list[tuple[str, float] | None], frame: np.ndarray, fps: fl
     have = [t is not None for t in times]
     if all(have):
         if fps is not None:
-            _no_fps(fps, "the recording has its own timestamps", path)
+            _no_fps(fps, f"the recording has its own timestamps ({times[0][0]}, ms)", path)
         stamps_ms = np.array([t[1] for t in times])
         return (stamps_ms - stamps_ms[0]) / KINECTRON_MS_PER_S, f"{times[0][0]} (ms)"
     if any(have):
@@ -1022,9 +1027,10 @@ def _kinectron_number(entry: tuple[int, dict], name: str, path: Path,
     return float(checked_number(value, name, f"frame {f}", path, **limits))
 
 
-def _node_kinect2_points(f: int, record: dict, path: Path) -> np.ndarray:
-    """``(25, 3)`` camera-space metres of one body record; NaN where a coordinate is null and
-    for the joints a 20-joint (ExerciseCheck) record lacks."""
+def _node_kinect2_points(f: int, record: dict, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(25, 3)`` camera-space metres and ``(25,)`` tracking states of one body record: NaN,
+    state 0, where a coordinate is null and for the joints a 20-joint (ExerciseCheck) record
+    lacks, except SpineShoulder, which its layout derives (state 1, inferred)."""
     joints = record.get("joints")
     layout = NODE_KINECT2_LAYOUTS.get(len(joints)) if isinstance(joints, list) else None
     if layout is None:
@@ -1038,7 +1044,8 @@ def _node_kinect2_points(f: int, record: dict, path: Path) -> np.ndarray:
             values = np.array(rows, dtype=np.float64)  # None (JSON null) becomes NaN
             if np.isfinite(values[~np.isnan(values)]).all() and \
                     (np.abs(values[~np.isnan(values)]) <= COORDINATE_LIMIT_M).all():
-                return to_kinect_v2(layout, values[None])[0][0]
+                points_m, joint_state = to_kinect_v2(layout, values[None])
+                return points_m[0], joint_state[0]
     except (KeyError, TypeError, ValueError, OverflowError):
         pass
     for j, joint in enumerate(joints):  # find and name the faulty value
@@ -1120,6 +1127,7 @@ def read_azure_json(path: str | Path, body: int | None = None, fps: float | None
         if body_id == chosen:
             points[f] = positions.T
     points_m, joint_state = to_kinect_v2(AZURE_KINECT, points)
+    _unit_checked(AZURE_KINECT, points_m, path)
     frame = _all_or_none(frame_ids, "frame_id", path)
     frame = np.arange(n, dtype=np.int64) if frame is None else frame
     stamp = _all_or_none(stamps, "timestamp_usec", path)
@@ -1133,6 +1141,28 @@ def read_azure_json(path: str | Path, body: int | None = None, fps: float | None
                         body_id=np.full(n, chosen, dtype=np.int64))
     return session_from_frame(table, path, where=lambda i: f"frame {i}",
                               error=ImportFormatError, time_column=time_column)
+
+
+#: A body in view of a depth sensor (0.5 m and more away) has a median |coordinate| of some
+#: tenths of a metre or more; converted from a tracker's unit, a median below this many metres
+#: means the file holds metres where the tracker writes a smaller unit.
+UNIT_MEDIAN_FLOOR_M = 0.02
+
+
+def _unit_checked(layout: SkeletonLayout, points_m: np.ndarray, path: Path) -> None:
+    """Refuse a recording of a tracker that writes millimetres (or another unit below the metre)
+    whose values are metres: converted, its body would be a thousand times too small."""
+    values = np.abs(points_m[np.isfinite(points_m)])
+    if layout.metres_per_unit >= 1.0 or values.size == 0:
+        return
+    median = float(np.median(values)) / layout.metres_per_unit
+    if median < UNIT_MEDIAN_FLOOR_M / layout.metres_per_unit:
+        unit = ("millimetres" if layout.metres_per_unit == 0.001
+                else f"units of {layout.metres_per_unit:g} m")
+        raise ImportFormatError(
+            f"joint coordinates look like metres, not {unit} (median |value| {median:.4g} < "
+            f"{UNIT_MEDIAN_FLOOR_M / layout.metres_per_unit:g}): {layout.name} writes {unit}",
+            path=path)
 
 
 def _optional_whole(item: dict, name: str, where: str, path: Path, high: int) -> int | None:
@@ -1298,6 +1328,7 @@ def read_azure_csv(path: str | Path, body: int | None = None,
     tracked = [int(counted[ids == b].sum()) for b in present]
     chosen = present[choose_body(present, tracked, body, path, "body id")]
     rows = np.flatnonzero(ids == chosen)
+    _unit_checked(layout, points_m[rows], path)
 
     if frame_column is not None:
         frame = _integer_columns(raw, [frame_column], *args, limit=FRAME_LIMIT)[rows, 0]

@@ -116,12 +116,16 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
                                      AngleRules.from_config(config.mapping))
     # The frames table's columns as arrays first; every figure is taken from them, and the
     # DataFrame only when asked for (RunResult.frames): a batch row does without.
-    columns = frame_columns(session, mapping, plan, simulation, similarity)
+    truth, truth_owner = robot_truth(session, robot)
+    columns = frame_columns(session, mapping, plan, simulation, similarity, truth)
     columns["evaluated"] = evaluated_frames(columns, config.evaluation)
     columns.update(robot_dynamics_columns(columns, robot, config, simulation.q,
                                           sole_poses=similarity.sole_poses))
     summary = summarize(session, robot, config, variant, mapping, simulation, columns)
     summary["floor"] = floor.describe()
+    summary["joint_roles"] = joint_roles(robot, mapping.joint_names)
+    if session.truth_rad:
+        summary["truth_robot"] = truth_owner
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
                      None, summary, floor, levelled, columns)
 
@@ -145,16 +149,44 @@ def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
                             path=session.source)
 
 
+def robot_roles(robot) -> dict[str, str]:
+    """Role -> joint of a robot (a duck-typed robot without roles: its canonical joints)."""
+    roles = getattr(robot, "roles", None)
+    if roles is None:
+        roles = {c: joint for c, (joint, _, _) in getattr(robot, "canonical", {}).items()}
+    return dict(roles)
+
+
+def joint_roles(robot, joints) -> dict[str, str]:
+    """``summary.json``'s ``joint_roles``: each driven joint -> the role it plays, for the joints
+    whose role is not their own name (none on NAO, whose names are the roles)."""
+    role_of = {joint: role for role, joint in robot_roles(robot).items()}
+    return {joint: role_of[joint] for joint in joints
+            if joint in role_of and role_of[joint] != joint}
+
+
+def robot_truth(session: Session, robot) -> tuple[dict[str, np.ndarray], str | None]:
+    """The session's ground truth named after the robot's joints (matched by role when it was
+    posed for another robot), and the robot it was posed for
+    (:func:`~imitate_eval.robot_description.truth_in_robot_joints`)."""
+    from .robot_description import truth_in_robot_joints
+
+    return truth_in_robot_joints(session.truth_rad, str(getattr(robot, "name", "robot")),
+                                 robot_roles(robot))
+
+
 def frames_table(session: Session, mapping: MappingResult, plan: ModePlan,
-                 simulation: SimulationResult, similarity: SimilarityResult) -> pd.DataFrame:
+                 simulation: SimulationResult, similarity: SimilarityResult,
+                 truth: dict[str, np.ndarray] | None = None) -> pd.DataFrame:
     """The ``frames.parquet`` table: one row per input frame, in input order (without the
-    ``evaluated`` flags and the robot's dynamics, which :func:`run_pipeline` adds)."""
-    return pd.DataFrame(frame_columns(session, mapping, plan, simulation, similarity))
+    ``evaluated`` flags and the robot's dynamics, which :func:`run_pipeline` adds; ``truth``: the
+    ground truth in the robot's joint names, default the session's own)."""
+    return pd.DataFrame(frame_columns(session, mapping, plan, simulation, similarity, truth))
 
 
 def frame_columns(session: Session, mapping: MappingResult, plan: ModePlan,
-                  simulation: SimulationResult, similarity: SimilarityResult
-                  ) -> dict[str, np.ndarray]:
+                  simulation: SimulationResult, similarity: SimilarityResult,
+                  truth: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """The columns of :func:`frames_table`, in its order, as arrays."""
     columns: dict[str, Any] = {
         "frame": session.frame,
@@ -169,7 +201,7 @@ def frame_columns(session: Session, mapping: MappingResult, plan: ModePlan,
         if name in robot_index:
             columns[f"robot_{name}"] = simulation.robot_rad[:, robot_index[name]]
         columns[f"human_{name}"] = mapping.human_rad[:, j]
-    for name, values in session.truth_rad.items():
+    for name, values in (session.truth_rad if truth is None else truth).items():
         columns[f"true_{name}"] = values
     columns.update(similarity.columns())
     for axis, values in zip("xyz", np.asarray(simulation.com_m).T, strict=True):
@@ -350,6 +382,16 @@ def _finite_or_none(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
+def inferred_points(session: Session) -> dict[str, int]:
+    """Kinect joint -> frames in which it is present but only inferred (state 1: by the sensor,
+    or estimated by the importer, as ExerciseCheck's SpineShoulder); joints never inferred are
+    left out."""
+    from .skeleton import KINECT_JOINTS
+
+    counts = np.count_nonzero(session.inferred & session.tracked, axis=0)
+    return {name: int(c) for name, c in zip(KINECT_JOINTS, counts, strict=True) if c}
+
+
 def summarize(session: Session, robot: Robot, config: Config, variant: str,
               mapping: MappingResult, simulation: SimulationResult,
               frames: FrameColumns) -> dict[str, Any]:
@@ -384,6 +426,8 @@ def summarize(session: Session, robot: Robot, config: Config, variant: str,
         "ill_conditioned_frames": int(np.count_nonzero(column(frames, "ill_conditioned",
                                                              bool))),
         "jump_limited_frames": int(np.count_nonzero(column(frames, "jump_limited", bool))),
+        "inferred_frames": int(np.count_nonzero(mapping.inferred.any(axis=1))),
+        "inferred_points": inferred_points(session),
         "duration_s": float(session.time_s[-1] - session.time_s[0]) if session.n_frames else 0.0,
         "mean_wbf": stat("wbf", np.mean),
         "mean_llf": stat("llf", np.mean),
