@@ -27,10 +27,18 @@
 * ``plain_loop``: the library's pipeline (read, ``pipeline.run_pipeline``) in a loop in two
   warm processes over the skeleton sessions, from a barrier after their warm-up to the last
   one done: the work itself, without the batch's rows, files and bookkeeping.
+* ``plain_pipeline_loop_rounds``: the same loop on the first ``N_ROUND_SESSIONS`` sessions,
+  ``N_ROUNDS`` times, and the least wall time per session; with ``--reference SRC``
+  (``benchmarks/run.py``) alternating with the package in SRC (e.g. main's ``src``, from
+  ``git archive main src | tar -x -C DIR``), and the ratio of the two least times.
 
 Timings depend on what else runs on the machine (the 1-minute load average is recorded): the
 ratios come from one run, and each row's CPU time (``session_cpu_ms``) gives the cost of a
-session on idle cores, ``idle_estimate_per_session_wall_ms`` = mean CPU time / 2 workers.
+session on idle cores, ``idle_estimate_per_session_wall_ms`` = mean CPU time / 2 workers;
+``idle_estimate_with_command_per_session_wall_ms`` adds the command's own CPU time per further
+session (``command_cpu_ms_per_further_session``, from the two runs' ``command_cpu_s``: rows
+collected, checkpoints), which shares the cores with the workers; the ``*_idle_estimate`` NTU
+hours are from it.
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ N_SESSIONS = 540
 N_SMALL = 60
 N_MAP = 16
 N_STAGES = 30
+N_ROUNDS = 4
+N_ROUND_SESSIONS = 160
 FRAMES = 90
 STRIDE = 45
 NTU_60_TAKES = 56_880
@@ -114,19 +124,32 @@ def make_sessions(folder: Path, n: int = N_SESSIONS) -> tuple[Path, Path]:
 
 
 def _run(arguments: list[str]) -> float:
+    return _run_with_cpu(arguments)[0]
+
+
+def _run_with_cpu(arguments: list[str]) -> tuple[float, float]:
+    """Wall time of the command, and the CPU time of its own process (resource's children
+    usage: the command and what it reaps; the batch's workers are reaped by the forkserver,
+    not by the command, so their CPU time is not in it: sessions.parquet has theirs)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     subprocess.run(_command() + arguments, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
-    return time.perf_counter() - started
+    wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def _batch(inputs: list[str], out: Path) -> dict:
-    wall = _run(["batch", *inputs, "--out", str(out), "--jobs", str(JOBS)])
+    wall, command_cpu = _run_with_cpu(["batch", *inputs, "--out", str(out), "--jobs", str(JOBS)])
     table = pd.read_parquet(out / "sessions.parquet")
     n = int(table["session"].nunique())
     ok = table[table["status"] == "ok"]
     figures = {"sessions": n, "failed": int((table["status"] != "ok").sum()),
-               "wall_s": round(wall, 2), "per_session_wall_ms": round(1e3 * wall / n, 2)}
+               "wall_s": round(wall, 2), "per_session_wall_ms": round(1e3 * wall / n, 2),
+               "command_cpu_s": round(command_cpu, 2)}
     for column in ("read_ms", "pipeline_ms", "row_ms", "session_ms", "session_cpu_ms"):
         figures[f"worker_mean_{column}"] = round(float(ok[column].mean()), 2)
     # CPU time is what a session costs whatever else runs; with JOBS workers on JOBS idle cores
@@ -155,7 +178,9 @@ def _maps(paths: list[Path], out: Path) -> dict:
         "per_session_wall_ms": round(1e3 * wall / len(paths), 1)}
 
 
-def _loop_worker(paths: list[str], barrier, results) -> None:
+def _loop_worker(paths: list[str], barrier, results, src: str | None = None) -> None:
+    if src is not None:   # another version of the package (the reference)
+        sys.path.insert(0, src)
     from imitate_eval import pipeline
     from imitate_eval.batch import BatchSettings, warm_worker
     from imitate_eval.ingest import read_session
@@ -169,12 +194,12 @@ def _loop_worker(paths: list[str], barrier, results) -> None:
     results.put(time.perf_counter())
 
 
-def _plain_loop(paths: list[Path]) -> dict:
+def _plain_loop(paths: list[Path], src: str | None = None) -> dict:
     context = multiprocessing.get_context("spawn")
     barrier = context.Barrier(JOBS + 1)
     results = context.Queue()
     workers = [context.Process(target=_loop_worker, args=([str(p) for p in paths[k::JOBS]],
-                                                          barrier, results))
+                                                          barrier, results, src))
                for k in range(JOBS)]
     for worker in workers:
         worker.start()
@@ -188,11 +213,31 @@ def _plain_loop(paths: list[Path]) -> dict:
             "per_session_wall_ms": round(1e3 * wall / len(paths), 2)}
 
 
+def plain_loop_rounds(paths: list[Path], reference_src: str | None = None,
+                      rounds: int = N_ROUNDS) -> dict:
+    """The plain loop on ``paths``, ``rounds`` times (alternating with the package in
+    ``reference_src`` when given): wall per session of each round, and the least. On a machine
+    shared with other work the least of several rounds is the closest to idle cores (the load
+    only ever adds), and alternating gives both versions the same chances."""
+    this, other = [], []
+    for _ in range(rounds):
+        this.append(_plain_loop(paths)["per_session_wall_ms"])
+        if reference_src:
+            other.append(_plain_loop(paths, reference_src)["per_session_wall_ms"])
+    figures = {"sessions": len(paths), "rounds_ms": this, "least_ms": min(this)}
+    if reference_src:
+        figures.update(reference_src=reference_src, reference_rounds_ms=other,
+                       reference_least_ms=min(other),
+                       least_over_reference_least=round(min(this) / min(other), 3))
+    return figures
+
+
 def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
     """CPU time (``time.process_time``) of each stage of a batch session, in one warm process,
     per session: the content hash, reading, the floor (find and level), mapping, modes,
-    simulation, similarity, the frames table (with the evaluated flags and the robot's
-    dynamics), the summary and the row; the stages are those of
+    simulation, similarity, the frames table's columns (with the evaluated flags and the
+    robot's dynamics; the DataFrame itself is built only when a run folder is written), the
+    summary and the row; the stages are those of
     :func:`imitate_eval.pipeline.run_pipeline`, called one by one. The first pass over the
     sessions warms up and is not counted."""
     from imitate_eval import pipeline
@@ -230,17 +275,20 @@ def stage_cpu_ms(paths: list[Path], repeats: int = 2) -> dict:
             stamps.append(time.process_time())
             similarity = evaluate_similarity(robot, sim.q, levelled.points_m, rules)
             stamps.append(time.process_time())
-            columns = pipeline.frame_columns(session, mapping, plan, sim, similarity)
+            truth, truth_owner = pipeline.robot_truth(session, robot)
+            columns = pipeline.frame_columns(session, mapping, plan, sim, similarity, truth)
             columns["evaluated"] = pipeline.evaluated_frames(columns, config.evaluation)
-            columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q))
-            frames = pd.DataFrame(columns)
+            columns.update(pipeline.robot_dynamics_columns(columns, robot, config, sim.q,
+                                                           similarity.sole_poses))
             stamps.append(time.process_time())
             summary = pipeline.summarize(session, robot, config, "galvvj", mapping, sim, columns)
             summary["floor"] = floor.describe()
+            summary["joint_roles"] = pipeline.joint_roles(robot, mapping.joint_names)
+            if session.truth_rad:
+                summary["truth_robot"] = truth_owner
             stamps.append(time.process_time())
             result_row(pipeline.RunResult(session, robot, config, "galvvj", mapping, plan, sim,
-                                          similarity, frames, summary, floor, levelled,
-                                          columns))
+                                          similarity, None, summary, floor, levelled, columns))
             stamps.append(time.process_time())
             if rep:  # the first pass warms up
                 for name, before, after in zip(names, stamps[:-1], stamps[1:], strict=True):
@@ -280,10 +328,16 @@ def run() -> dict:
                              _batch([str(parquet_dir)], tmp_path / "out-parquet"))
         maps = _say("map per session", _maps(skeletons[:N_MAP], tmp_path / "maps"))
         stages = _say("CPU per stage", stage_cpu_ms(skeletons[:N_STAGES]))
+        rounds = _say("plain loop, rounds", plain_loop_rounds(
+            skeletons[:N_ROUND_SESSIONS], os.environ.get("IMITATE_EVAL_REFERENCE")))
 
     n, n_small = batch_skeleton["sessions"], small["sessions"]
     marginal_s = (batch_skeleton["wall_s"] - small["wall_s"]) / (n - n_small)
     fixed_s = small["wall_s"] - n_small * marginal_s
+    # The command's own CPU time per further session (collecting rows, checkpoints): it shares
+    # the two cores with the workers, so the idle estimate counts it too.
+    command_ms = 1e3 * (batch_skeleton["command_cpu_s"] - small["command_cpu_s"]) / (n - n_small)
+    idle_ms = (batch_skeleton["worker_mean_session_cpu_ms"] + command_ms) / JOBS
 
     def hours(takes: int) -> float:
         return round((fixed_s + takes * marginal_s) / 3600, 2)
@@ -302,6 +356,7 @@ def run() -> dict:
         "resume_wall_s": round(resume_s, 2),
         "map_one_subprocess_per_session": maps,
         "plain_pipeline_loop": loop,
+        "plain_pipeline_loop_rounds": rounds,
         "stage_cpu_ms_per_session": stages,
         "map_over_batch_per_session": round(maps["per_session_wall_ms"]
                                             / batch_skeleton["per_session_wall_ms"], 1),
@@ -312,11 +367,12 @@ def run() -> dict:
         "ntu120_hours_batch": hours(NTU_120_TAKES),
         "ntu120_hours_map": round(NTU_120_TAKES * maps["per_session_wall_ms"] / 3.6e6, 1),
         "sessions_per_hour_batch": round(3600 / marginal_s),
-        # From CPU time (what a session costs on idle cores, whatever else ran meanwhile).
-        "ntu60_hours_idle_estimate": round(
-            NTU_60_TAKES * batch_skeleton["idle_estimate_per_session_wall_ms"] / 3.6e6, 2),
-        "ntu120_hours_idle_estimate": round(
-            NTU_120_TAKES * batch_skeleton["idle_estimate_per_session_wall_ms"] / 3.6e6, 2),
+        # From CPU time (what a session costs on idle cores, whatever else ran meanwhile): the
+        # workers' per session and the command's own per further session, over the 2 cores.
+        "command_cpu_ms_per_further_session": round(command_ms, 2),
+        "idle_estimate_with_command_per_session_wall_ms": round(idle_ms, 2),
+        "ntu60_hours_idle_estimate": round(NTU_60_TAKES * idle_ms / 3.6e6, 2),
+        "ntu120_hours_idle_estimate": round(NTU_120_TAKES * idle_ms / 3.6e6, 2),
     }
 
 

@@ -601,6 +601,42 @@ def test_nothing_switches_or_starts_while_walking():
     assert (plan.requested_support == "both").all()
 
 
+def test_the_steps_table_is_plan_gait_of_each_walk_at_its_start():
+    # Two walks (as above): plan.steps is plan_gait's table of each walk command, its times
+    # moved to the walk's start, one after the other, with the walk's row number; the same
+    # values and dtypes as building it from those tables with pandas.
+    frames = [pose(STAND, 0, 0.0 if f < 13 else 0.30 if f < 25 else 0.60) for f in range(140)]
+    gait_config = config(step_duration_s=0.41)
+    plan = plan_modes(session_of(frames), gait_config)
+    tables = []
+    for k, command in enumerate(plan.walk_commands.itertuples()):
+        steps = plan_gait(command.dx_m, command.dy_m, command.dyaw_rad, gait_config.gait)
+        assert len(steps) == command.n_steps
+        tables.append(steps.assign(walk=k, start_time_s=steps["start_time_s"] + command.time_s,
+                                   end_time_s=steps["end_time_s"] + command.time_s))
+    expected = pd.concat(tables, ignore_index=True)[list(STEP_COLUMNS)]
+    assert len(tables) == 2
+    pd.testing.assert_frame_equal(plan.steps, expected, check_exact=True)
+
+
+@pytest.mark.parametrize("n", [0, 1, 5])
+def test_typed_table_is_pandas_own_table(n):
+    from imitate_eval.modes import typed_table
+
+    rng = np.random.default_rng(n)
+    columns = {"frame": np.arange(n, dtype=np.int64), "time_s": rng.normal(size=n),
+               "flag": rng.normal(size=n) > 0, "n_steps": np.arange(n, dtype=np.int64) * 3,
+               "dx_m": rng.normal(size=n)}
+    table = typed_table(columns)
+    pd.testing.assert_frame_equal(table, pd.DataFrame(columns), check_exact=True)
+    assert table.columns.dtype == pd.DataFrame(columns).columns.dtype
+    # Its own copy of the data and of the column names: changing one table changes no other.
+    table.iloc[:, 1] = 7.0
+    table.columns.name = "renamed"
+    assert typed_table(columns).columns.name is None
+    assert (columns["time_s"] != 7.0).all() or n == 0
+
+
 def test_single_support_on_one_foot_to_the_other_goes_through_double():
     # Left foot up (frames 5..19), then the right foot up instead (20..39): the lifted foot is
     # now below the other, so three loops later (22) both feet, three more (25) the left foot.

@@ -126,6 +126,31 @@ def test_replayed_polygons_are_the_simulations(tmp_path):
         assert frames.loc[frames["mode"] == "walking", "zmp_x_m"].isna().all()
 
 
+def test_the_similaritys_sole_poses_rebuild_the_same_geometry():
+    """run_pipeline hands the soles' poses of the similarity evaluation to the replay; its own
+    forward kinematics gives the same corners, heights, polygons and ZMP margins to the bit."""
+    from imitate_eval.pipeline import run_pipeline
+    from imitate_eval.replay import replay
+    from imitate_eval.robot import load_robot
+    from imitate_eval.synth import synthesize
+
+    robot = load_robot("nao")
+    for program in ("walk", "experiment1"):
+        session = synthesize(program, "slim", seed=3, noise=True, duration_scale=0.4).session
+        result = run_pipeline(session, robot)
+        q, columns = result.simulation.q, result.columns
+        own = replay(columns, robot, "fsr", q, keypoints=False)
+        given_poses = replay(columns, robot, "fsr", q, keypoints=False,
+                             sole_poses=result.similarity.sole_poses)
+        assert own.sole_corners_m.tobytes() == given_poses.sole_corners_m.tobytes()
+        assert own.sole_height_m.tobytes() == given_poses.sole_height_m.tobytes()
+        for a, b in zip(own.polygons, given_poses.polygons, strict=True):
+            for name in ("vertices_m", "normals", "offsets_m"):
+                assert getattr(a, name).tobytes() == getattr(b, name).tobytes()
+        again = zmp.run_zmp_columns(columns, robot, "fsr", q)    # without the given poses
+        assert again["zmp_margin_m"].tobytes() == columns["zmp_margin_m"].tobytes()
+
+
 def test_a_run_without_base_pose_is_a_clear_error():
     from imitate_eval.errors import RunDirectoryError
     from imitate_eval.replay import configurations
@@ -150,3 +175,20 @@ def test_the_fast_hull_is_the_balancers(seed, n):
     polygon = convex_polygon(points)
     for name in ("vertices_m", "normals", "offsets_m"):
         np.testing.assert_allclose(getattr(polygon, name), getattr(expected, name), atol=1e-12)
+
+
+def test_rounding_all_points_at_once_is_pythons_round():
+    # round_points against Python's round(x, 12) to the bit: random coordinates, values at and
+    # next to the halves of the last decimal (ties), tiny and signed zeros, large, infinite.
+    from imitate_eval.replay import round_points
+
+    rng = np.random.default_rng(11)
+    halves = (np.arange(-3000, 3000) + 0.5) / 1e12
+    values = np.concatenate([
+        rng.normal(scale=0.2, size=50_000), rng.normal(scale=8.0, size=5_000), halves,
+        np.nextafter(halves, np.inf), np.nextafter(halves, -np.inf),
+        np.arange(-3000, 3000) / 1e12, [0.0, -0.0, 1e-13, -1e-13, 5e-13, -5e-13, 1e5, 9e3,
+                                        123.456789012345, np.inf, -np.inf]])
+    expected = np.array([round(v, 12) for v in values.tolist()])
+    assert round_points(values).tobytes() == expected.tobytes()
+    assert round_points(values.reshape(-1, 1)).shape == (len(values), 1)

@@ -7,6 +7,7 @@ the run directory atomically (built in a temporary folder, renamed into place wh
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import platform
@@ -61,7 +62,12 @@ def map_targets(session: Session, robot: Robot, config: Config,
 
 @dataclass(frozen=True)
 class RunResult:
-    """Everything one ``map`` run computed, in memory."""
+    """Everything one ``map`` run computed, in memory.
+
+    ``frames`` is the frames table; given as None (what :func:`run_pipeline` does) it is built
+    from ``columns`` when first read: a batch row needs only the columns, and a DataFrame of
+    some 170 columns costs about 5 ms of a 3-s session's budget.
+    """
 
     session: Session
     robot: Robot
@@ -71,13 +77,20 @@ class RunResult:
     plan: ModePlan
     simulation: SimulationResult
     similarity: SimilarityResult
-    frames: pd.DataFrame
+    _frames: pd.DataFrame | None
     summary: dict[str, Any]
     floor: Floor | None = None
     levelled: Session | None = None   # the session in the floor's levelled frame
     #: ``frames``' columns as numpy arrays, in its order (what the figures are computed from:
     #: pandas spends some 50 us on every column it hands out, a dict a few nanoseconds).
     columns: Mapping[str, np.ndarray] | None = None
+
+    @property
+    def frames(self) -> pd.DataFrame:
+        """The frames table (``frames.parquet``), built from ``columns`` on first use."""
+        if self._frames is None:
+            object.__setattr__(self, "_frames", pd.DataFrame(self.columns))
+        return self._frames
 
 
 def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *,
@@ -102,18 +115,19 @@ def run_pipeline(session: Session, robot: Robot, config: Config | None = None, *
     similarity = evaluate_similarity(robot, simulation.q, levelled.points_m,
                                      AngleRules.from_config(config.mapping))
     # The frames table's columns as arrays first; every figure is taken from them, and the
-    # DataFrame is built once, at the end.
+    # DataFrame only when asked for (RunResult.frames): a batch row does without.
     truth, truth_owner = robot_truth(session, robot)
     columns = frame_columns(session, mapping, plan, simulation, similarity, truth)
     columns["evaluated"] = evaluated_frames(columns, config.evaluation)
-    columns.update(robot_dynamics_columns(columns, robot, config, simulation.q))
+    columns.update(robot_dynamics_columns(columns, robot, config, simulation.q,
+                                          sole_poses=similarity.sole_poses))
     summary = summarize(session, robot, config, variant, mapping, simulation, columns)
     summary["floor"] = floor.describe()
     summary["joint_roles"] = joint_roles(robot, mapping.joint_names)
     if session.truth_rad:
         summary["truth_robot"] = truth_owner
     return RunResult(session, robot, config, variant, mapping, plan, simulation, similarity,
-                     pd.DataFrame(columns), summary, floor, levelled, columns)
+                     None, summary, floor, levelled, columns)
 
 
 def require_mappable_frames(session: Session, mapping: MappingResult) -> None:
@@ -217,13 +231,15 @@ def with_robot_dynamics(frames: pd.DataFrame, robot, config: Config,
 
 
 def robot_dynamics_columns(frames: FrameColumns, robot, config: Config,
-                           q_batch: np.ndarray) -> dict[str, np.ndarray]:
-    """The columns :func:`with_robot_dynamics` appends, of a frames table or its columns."""
+                           q_batch: np.ndarray, sole_poses=None) -> dict[str, np.ndarray]:
+    """The columns :func:`with_robot_dynamics` appends, of a frames table or its columns
+    (``sole_poses``: the soles' poses at ``q_batch`` when at hand, ``SimilarityResult``'s)."""
     from .replay import base_pose_columns
     from .zmp import run_zmp_columns
 
     return {**base_pose_columns(q_batch),
-            **run_zmp_columns(frames, robot, config.balance.support_polygon, q_batch)}
+            **run_zmp_columns(frames, robot, config.balance.support_polygon, q_batch,
+                              sole_poses)}
 
 
 def walk_command_columns(frame: np.ndarray, commands: pd.DataFrame) -> dict[str, np.ndarray]:
@@ -345,6 +361,13 @@ def truth_errors(frames: FrameColumns) -> tuple[float, float]:
 
 
 def versions() -> dict[str, str]:
+    """The versions of the tool and of its main libraries (a copy: summary.json's)."""
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> dict[str, str]:
+    # Once per process: matplotlib works its version out on every read (~0.3 ms a session).
     import clarabel
     import matplotlib
     import pinocchio
