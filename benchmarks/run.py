@@ -5,9 +5,10 @@ Speeds are reported as ratios measured in the same run (e.g. vectorised vs per-f
 they compare like with like on whatever machine runs them. Results go to reports/bench/bench.json.
 
 Usage: python benchmarks/run.py [NAME ...] [--reference SRC]
-(NAME: mapping, balance, compare; default all). ``--reference SRC``: the balance benchmark also
-runs the simulation of the package in SRC (e.g. ``git archive <commit> src | tar -x -C DIR``,
-then ``DIR/src``) in the same process, alternating with this one, and reports the ratio.
+(NAME: a ``bench_NAME.py`` beside this file, e.g. mapping, balance, batch; default all).
+``--reference SRC``: the balance (and batch) benchmark also runs the package in SRC (e.g.
+``git archive <commit> src | tar -x -C DIR``, then ``DIR/src``) in the same process, alternating
+with this one, and reports the ratio.
 """
 
 from __future__ import annotations
@@ -39,7 +40,17 @@ def main(argv: list[str]) -> int:
             return 2
         os.environ["IMITATE_EVAL_REFERENCE"] = argv[at + 1]
         argv = argv[:at] + argv[at + 2:]
-    names = argv or sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
+    known = sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
+    if any(arg in ("-h", "--help") for arg in argv):
+        print(f"usage: python benchmarks/run.py [NAME ...] [--reference SRC]; NAME one of "
+              f"{', '.join(known)} (default all)")
+        return 0
+    unknown = [name for name in argv if name not in known]
+    if unknown:
+        print(f"unknown benchmark {unknown[0]!r}; expected one of {', '.join(known)}",
+              file=sys.stderr)
+        return 2
+    names = argv or known
     results = {"machine": {"python": platform.python_version(), "processor": platform.machine(),
                            "system": platform.system()}}
     for name in names:
@@ -51,7 +62,9 @@ def main(argv: list[str]) -> int:
         print(json.dumps(figures, indent=2), flush=True)
     out = HERE.parent / "reports" / "bench" / "bench.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    partial = out.with_name(out.name + ".tmp")     # never a half-written bench.json
+    partial.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    partial.replace(out)
     print(f"saved {out}")
     return 0
 
