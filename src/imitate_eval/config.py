@@ -46,6 +46,12 @@ class MappingConfig:
     torso_outlier_m: float = _spec(0.06, 0.001, 10.0,
                                    doc="a torso point this far off the template's fit is left "
                                        "out of it for that frame (a leaping error)")
+    torso_bend_shrinkage: bool = _spec(True,
+                                       doc="with the torso template: each torso body's bend "
+                                           "relative to the whole torso is shrunk towards its "
+                                           "running mean as far as the fits' residual noise "
+                                           "explains its variation (false: each body's own "
+                                           "fit)")
     inferred_policy: str = _spec("use", choices=("use", "hold"),
                                  doc="inferred joints: 'use' them (flagged) or 'hold' the last "
                                      "value as for untracked joints")

@@ -296,7 +296,10 @@ class AngleRules:
     (:func:`~imitate_eval.continuity.conditioning_weight`); ``max_hyperextension_rad``: a knee
     bent more than this is flexed forwards whatever the projection's sign; ``torso_template``:
     the torso frames are built from the two rigid bodies of the torso fitted to their averaged
-    shapes (:mod:`imitate_eval.mapping_kernels`), with ``template_tau_s`` and ``outlier_m``.
+    shapes (:mod:`imitate_eval.mapping_kernels`), with ``template_tau_s`` and ``outlier_m``,
+    for the segmented torso (the one-frame variants use the measured points); ``bend_shrinkage``:
+    each body's bend relative to the whole torso is shrunk towards its running mean as far as
+    the fits' noise explains its variation (docs/mapping.md, "The torso template").
     """
 
     degenerate_sin: float = 1e-3
@@ -306,6 +309,7 @@ class AngleRules:
     torso_template: bool = True
     template_tau_s: float = 3.0
     outlier_m: float = 0.06
+    bend_shrinkage: bool = True
 
     @classmethod
     def from_config(cls, mapping: MappingConfig) -> AngleRules:
@@ -316,13 +320,15 @@ class AngleRules:
                    max_hyperextension_rad=mapping.max_hyperextension_rad,
                    torso_template=mapping.temporal_filter == "torso-template",
                    template_tau_s=mapping.torso_template_tau_s,
-                   outlier_m=mapping.torso_outlier_m)
+                   outlier_m=mapping.torso_outlier_m,
+                   bend_shrinkage=mapping.torso_bend_shrinkage)
 
     def params(self) -> np.ndarray:
         """The kernel's parameter array (``mapping_kernels.P_*``)."""
         return np.array([self.degenerate_sin, self.ill_sin, self.well_sin,
                          self.max_hyperextension_rad, 1.0 if self.torso_template else 0.0,
-                         self.template_tau_s, self.outlier_m])
+                         self.template_tau_s, self.outlier_m,
+                         1.0 if self.bend_shrinkage else 0.0])
 
 
 #: The plain per-frame formulas (``[mapping] temporal_filter = "none"``): no blending, no torso
@@ -615,13 +621,15 @@ class FrameMapper:
     (:func:`mapping_kernels.galvvj_step` and :func:`~mapping_kernels.targets_step`), so a
     session fed frame by frame gives the same targets, bit for bit. ``map_frame`` returns the
     targets of :attr:`joint_names` (radians, in the robot's convention and limits; the hands'
-    opening fractions).
+    opening fractions). One call is one compiled call on buffers made once: nothing is built
+    per frame but, without ``out=``, the returned array.
 
     Example::
 
         mapper = FrameMapper(load_robot("nao"))
-        for points, t in kinect_stream:            # (25, 3) camera metres, seconds
-            targets = mapper.map_frame(points, t)
+        targets = np.empty(len(mapper.joint_names))
+        for points, t in kinect_stream:            # (25, 3) float64 camera metres, seconds
+            mapper.map_frame(points, t, out=targets)
     """
 
     def __init__(self, robot: Any, config: Config | None = None, *,
@@ -634,8 +642,7 @@ class FrameMapper:
         self._variant = _VARIANT_CODE[torso]
         self._params = AngleRules.from_config(config.mapping).params()
         self._hold_inferred = config.mapping.inferred_policy == "hold"
-        self._no_face = np.full(3, np.nan)
-        self._unknown_hands = np.zeros(2, dtype=np.int8)
+        self._n = len(self._side.joint_names)
         self.reset()
 
     @property
@@ -647,38 +654,38 @@ class FrameMapper:
         side = self._side
         self._floats, self._ints = kernels.pack_frame_context(
             self._variant, self._params, kernels.initial_state(_initial_angles()), *side.args(),
-            side.target_state())
+            side.target_state(), self._hold_inferred)
 
     def map_frame(self, points_m: np.ndarray, time_s: float, *,
                   joint_state: np.ndarray | None = None,
-                  hand_state: tuple[int, int] | np.ndarray | None = None,
-                  face_angles_rad: np.ndarray | None = None) -> np.ndarray:
+                  hand_state: np.ndarray | None = None,
+                  face_angles_rad: np.ndarray | None = None,
+                  out: np.ndarray | None = None) -> np.ndarray:
         """The targets of one frame.
 
         Args:
-            points_m: ``(25, 3)`` Kinect camera-space metres, SDK order; NaN where missing.
+            points_m: ``(25, 3)`` float64 Kinect camera-space metres, SDK order; NaN where
+                missing.
             time_s: the frame's time (s), increasing from call to call.
-            joint_state: ``(25,)`` Kinect tracking states (default: every finite point
+            joint_state: ``(25,)`` integer Kinect tracking states (default: every finite point
                 tracked); untracked points (and inferred ones under the "hold" policy) are
                 not used.
-            hand_state: the two Kinect hand states (left, right); default unknown (the hands
-                keep their last opening).
-            face_angles_rad: face-tracking (pitch, yaw, roll) for the head; default: HeadPitch
-                from the Neck->Head vector.
+            hand_state: ``(2,)`` integer Kinect hand states (left, right); default unknown
+                (the hands keep their last opening).
+            face_angles_rad: ``(3,)`` face-tracking (pitch, yaw, roll) for the head; default:
+                HeadPitch from the Neck->Head vector.
+            out: a float64 array of ``len(joint_names)`` to write the targets into (the
+                fastest call); default a new array.
 
         Returns:
-            A new ``(k,)`` array of targets, in :attr:`joint_names` order.
+            ``out`` (or the new array): the targets in :attr:`joint_names` order.
         """
-        points = points_m
-        if joint_state is not None:
-            state = np.asarray(joint_state)
-            usable = (state == 2) | (state == 1) if not self._hold_inferred else state == 2
-            points = np.where(usable[:, None], points_m, np.nan)
-        if face_angles_rad is None:
-            face, use_face = self._no_face, False
-        else:
-            face, use_face = face_angles_rad, True
-        hands = self._unknown_hands if hand_state is None else hand_state
-        return kernels.frame_step(points, time_s, face, hands, use_face, self._floats,
-                                  self._ints, np.empty(len(self._side.joint_names)))
-
+        if out is None:
+            out = np.empty(self._n)
+        if not kernels.frame_step(points_m, time_s, joint_state, hand_state, face_angles_rad,
+                                  self._floats, self._ints, out):
+            raise ValueError(f"map_frame: points_m must be (25, 3), joint_state (25,) and out "
+                             f"({self._n},); got {np.shape(points_m)}, "
+                             f"{None if joint_state is None else np.shape(joint_state)}, "
+                             f"{np.shape(out)}")
+        return out

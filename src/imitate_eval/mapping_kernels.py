@@ -58,7 +58,16 @@ ANKLE = (JOINT_INDEX["AnkleLeft"], JOINT_INDEX["AnkleRight"])
 #: spine piece: together they give the body's normal.
 UPPER_BODY = np.array([SPINE_MID, SPINE_SHOULDER, SHOULDER[0], SHOULDER[1], NECK])
 LOWER_BODY = np.array([SPINE_BASE, SPINE_MID, HIP[0], HIP[1]])
+#: The whole torso as one rigid body (the bend shrinkage's long baselines), and where each
+#: point of the two bodies sits in it.
+WHOLE_BODY = np.array([SPINE_BASE, SPINE_SHOULDER, SHOULDER[0], SHOULDER[1], SPINE_MID, NECK,
+                       HIP[0], HIP[1]])
+UPPER_IN_WHOLE = np.array([4, 1, 2, 3, 5])
+LOWER_IN_WHOLE = np.array([0, 4, 6, 7])
 BODY_BOTTOM, BODY_TOP, BODY_LEFT, BODY_RIGHT = 0, 1, 2, 3
+#: Below this point variance (m^2: 1 um of residual) the points are taken as noise-free and
+#: no bend is shrunk (an ideal skeleton maps exactly).
+SHRINK_MIN_VARIANCE_M2 = 1e-12
 #: Distance of the virtual normal point from the body's centroid (m): the size of a body.
 NORMAL_POINT_M = 0.15
 
@@ -81,8 +90,8 @@ _UPPER_ARM = (5, 6)
 _THIGH = (7, 8)
 
 #: Parameters (``params`` array of :func:`galvvj_step`), by position.
-P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER = range(7)
-N_PARAMS = 7
+P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER, P_SHRINK = range(8)
+N_PARAMS = 8
 
 TRIVIAL_M = 1e-12        # a link shorter than this is missing
 NAN = math.nan
@@ -90,12 +99,14 @@ NAN = math.nan
 # State layout (``state`` array), by offset.
 S_LAST = 0                             # the canonical angles of the frame before (25)
 S_WORLD = 25                           # world frame: set flag, then x, y, z axes (1 + 9)
-_UPPER_SLOTS = len(UPPER_BODY)
-_LOWER_SLOTS = len(LOWER_BODY)
 # A template: set flag, frames fitted, time of the last fit, R (9), then the shape (3 per point).
 S_UPPER = 35
-S_LOWER = S_UPPER + 12 + 3 * _UPPER_SLOTS
-STATE_SIZE = S_LOWER + 12 + 3 * _LOWER_SLOTS
+S_LOWER = S_UPPER + 12 + 3 * len(UPPER_BODY)
+S_WHOLE = S_LOWER + 12 + 3 * len(LOWER_BODY)
+# The bend shrinkage: frames, time of the last, the points' variance, then per body (upper,
+# lower) the running mean and variance of its bend (3 + 3).
+S_BEND = S_WHOLE + 12 + 3 * len(WHOLE_BODY)
+STATE_SIZE = S_BEND + 15
 
 
 def initial_state(initial_angles: np.ndarray) -> np.ndarray:
@@ -179,13 +190,18 @@ def _torso_frame(z_vec, side_vec, sign, ds):
 # --------------------------------------------------------------------------------------------
 # The torso template
 
-@_compiled()
+@_compiled(inline="always")
+def _row(T, a):
+    return (T[a, 0], T[a, 1], T[a, 2])
+
+
+@_compiled(inline="always")
 def _rotate(R, a):
     return (R[0] * a[0] + R[1] * a[1] + R[2] * a[2], R[3] * a[0] + R[4] * a[1] + R[5] * a[2],
             R[6] * a[0] + R[7] * a[1] + R[8] * a[2])
 
 
-@_compiled()
+@_compiled(inline="always")
 def _rotate_back(R, a):
     return (R[0] * a[0] + R[3] * a[1] + R[6] * a[2], R[1] * a[0] + R[4] * a[1] + R[7] * a[2],
             R[2] * a[0] + R[5] * a[1] + R[8] * a[2])
@@ -193,8 +209,8 @@ def _rotate_back(R, a):
 
 @_compiled()
 def _kabsch_svd(p, body, T, use, cP, cT, R):
-    """The least-squares rotation by SVD (Kabsch), where Gauss-Newton from the last rotation
-    does not converge (the first fits, a body seen again after a long gap)."""
+    """The least-squares rotation by SVD (Kabsch), where the polar iteration fails (a
+    cross-covariance that is singular or would give a reflection)."""
     H = np.zeros((3, 3))
     for a in range(len(body)):
         if use & (1 << a):
@@ -213,12 +229,12 @@ def _kabsch_svd(p, body, T, use, cP, cT, R):
 
 @_compiled()
 def _polar_rotation(m, R):
-    """The rotation nearest the 3x3 matrix ``m`` (row-major (9,)), into ``R``: its orthogonal
-    polar factor by Newton's iteration with determinant scaling (Higham), quadratic from the
-    start. False where ``m`` is singular or the factor is a reflection (then SVD decides)."""
-    x = m.copy()
+    """The rotation nearest the 3x3 matrix ``m`` (a row-major 9-tuple), into ``R``: its
+    orthogonal polar factor by Newton's iteration with determinant scaling (Higham), quadratic
+    from the start. False where ``m`` is singular or the factor is a reflection (then SVD
+    decides)."""
+    a, b, c, d, e, f, g, h, i = m
     for _ in range(20):
-        a, b, c, d, e, f, g, h, i = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8]
         # The inverse transpose is the cofactor matrix over the determinant.
         c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
         c10, c11, c12 = c * h - b * i, a * i - c * g, b * g - a * h
@@ -229,21 +245,17 @@ def _polar_rotation(m, R):
         # Scaling speeds up the first steps; near convergence |det| is 1 and it is left out.
         zeta = abs(det) ** (-1.0 / 3.0) if abs(abs(det) - 1.0) > 1e-3 else 1.0
         u, v = 0.5 * zeta, 0.5 / (zeta * det)
-        new = (u * a + v * c00, u * b + v * c01, u * c + v * c02,
-               u * d + v * c10, u * e + v * c11, u * f + v * c12,
-               u * g + v * c20, u * h + v * c21, u * i + v * c22)
-        change = 0.0
-        for k in range(9):
-            change = max(change, abs(new[k] - x[k]))
-            x[k] = new[k]
+        na, nb, nc = u * a + v * c00, u * b + v * c01, u * c + v * c02
+        nd, ne, nf = u * d + v * c10, u * e + v * c11, u * f + v * c12
+        ng, nh, ni = u * g + v * c20, u * h + v * c21, u * i + v * c22
+        change = max(abs(na - a), abs(nb - b), abs(nc - c), abs(nd - d), abs(ne - e),
+                     abs(nf - f), abs(ng - g), abs(nh - h), abs(ni - i))
+        a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
         if change < 1e-13:          # quadratic: the next step would be at rounding level
             break
-    det = (x[0] * (x[4] * x[8] - x[5] * x[7]) - x[1] * (x[3] * x[8] - x[5] * x[6])
-           + x[2] * (x[3] * x[7] - x[4] * x[6]))
-    if not det > 0.0:
+    if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
         return False
-    for k in range(9):
-        R[k] = x[k]
+    R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8] = a, b, c, d, e, f, g, h, i
     return True
 
 
@@ -251,7 +263,8 @@ def _polar_rotation(m, R):
 def _fit(p, body, T, use, R):
     """Fit rotation ``R`` (in place) and the centroids: ``p_i - cP ~ R (T_i - cT)`` over the
     points whose bits are set in ``use`` (least squares: the rotation nearest the
-    cross-covariance, Kabsch's problem). Returns (cP, cT, worst point, its residual, ok)."""
+    cross-covariance, Kabsch's problem). Returns (cP, cT, worst point, its residual, the sum of
+    squared residuals, ok)."""
     k = len(body)
     count = 0
     cP = (0.0, 0.0, 0.0)
@@ -260,19 +273,25 @@ def _fit(p, body, T, use, R):
         if use & (1 << a):
             count += 1
             cP = _add(cP, _v(p, body[a]))
-            cT = _add(cT, (T[a, 0], T[a, 1], T[a, 2]))
+            cT = _add(cT, _row(T, a))
     if count < 3:
-        return cP, cT, -1, 0.0, False
+        return cP, cT, -1, 0.0, 0.0, False
     cP = _mul(cP, 1.0 / count)
     cT = _mul(cT, 1.0 / count)
-    m = np.zeros(9)                  # sum of (p_i - cP) (T_i - cT)^T
+    m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = m8 = 0.0   # sum of (p_i - cP) (T_i - cT)^T
     for a in range(k):
         if use & (1 << a):
             b = _sub(_v(p, body[a]), cP)
-            t = _sub((T[a, 0], T[a, 1], T[a, 2]), cT)
-            for i in range(3):
-                for j in range(3):
-                    m[3 * i + j] += b[i] * t[j]
+            t = _sub(_row(T, a), cT)
+            m0 += b[0] * t[0]
+            m1 += b[0] * t[1]
+            m2 += b[0] * t[2]
+            m3 += b[1] * t[0]
+            m4 += b[1] * t[1]
+            m5 += b[1] * t[2]
+            m6 += b[2] * t[0]
+            m7 += b[2] * t[1]
+            m8 += b[2] * t[2]
     # Each torso body is nearly flat (spine and shoulder or hip line in the frontal plane), so
     # the cross-covariance is nearly of rank 2 and noise can flip its determinant. A virtual
     # point along the body's normal (lateral x vertical, which turns with the body) makes it
@@ -281,70 +300,85 @@ def _fit(p, body, T, use, R):
     if use & axes == axes:
         bn = _cross(_sub(_v(p, body[BODY_LEFT]), _v(p, body[BODY_RIGHT])),
                     _sub(_v(p, body[BODY_TOP]), _v(p, body[BODY_BOTTOM])))
-        tn = _cross(_sub((T[BODY_LEFT, 0], T[BODY_LEFT, 1], T[BODY_LEFT, 2]),
-                         (T[BODY_RIGHT, 0], T[BODY_RIGHT, 1], T[BODY_RIGHT, 2])),
-                    _sub((T[BODY_TOP, 0], T[BODY_TOP, 1], T[BODY_TOP, 2]),
-                         (T[BODY_BOTTOM, 0], T[BODY_BOTTOM, 1], T[BODY_BOTTOM, 2])))
+        tn = _cross(_sub(_row(T, BODY_LEFT), _row(T, BODY_RIGHT)),
+                    _sub(_row(T, BODY_TOP), _row(T, BODY_BOTTOM)))
         bl, tl = _norm(bn), _norm(tn)
         if bl > 0.0 and tl > 0.0:
-            bn = _mul(bn, NORMAL_POINT_M / bl)
-            tn = _mul(tn, NORMAL_POINT_M / tl)
-            for i in range(3):
-                for j in range(3):
-                    m[3 * i + j] += bn[i] * tn[j]
-    if not _polar_rotation(m, R):
+            s = NORMAL_POINT_M * NORMAL_POINT_M / (bl * tl)
+            m0 += s * bn[0] * tn[0]
+            m1 += s * bn[0] * tn[1]
+            m2 += s * bn[0] * tn[2]
+            m3 += s * bn[1] * tn[0]
+            m4 += s * bn[1] * tn[1]
+            m5 += s * bn[1] * tn[2]
+            m6 += s * bn[2] * tn[0]
+            m7 += s * bn[2] * tn[1]
+            m8 += s * bn[2] * tn[2]
+    if not _polar_rotation((m0, m1, m2, m3, m4, m5, m6, m7, m8), R):
         _kabsch_svd(p, body, T, use, cP, cT, R)
-    worst, worst_r = -1, 0.0
+    worst, worst_r, ss = -1, 0.0, 0.0
     for a in range(k):
         if use & (1 << a):
-            arm = _rotate(R, _sub((T[a, 0], T[a, 1], T[a, 2]), cT))
-            r = _norm(_sub(_sub(_v(p, body[a]), cP), arm))
-            if r > worst_r:
-                worst, worst_r = a, r
-    return cP, cT, worst, worst_r, True
+            arm = _rotate(R, _sub(_row(T, a), cT))
+            res = _sub(_sub(_v(p, body[a]), cP), arm)
+            r2 = _dot(res, res)
+            ss += r2
+            if r2 > worst_r:
+                worst, worst_r = a, r2
+    return cP, cT, worst, math.sqrt(worst_r), ss, True
 
 
 @_compiled()
-def _template_step(p, body, t, tau_s, outlier_m, st, out):
-    """One rigid body of the torso template: ``out (k, 3)`` its fitted points (the measured
-    ones, NaN where missing, until the template exists). ``st``: the body's state slice."""
+def _template_fit(p, body, outlier_m, st):
+    """Fit one rigid body's template to the frame (its state slice ``st``; the rotation into
+    ``st[3:12]``). Returns (fitted, points used (bits), cP, cT, sum of squared residuals)."""
     k = len(body)
     present = 0
     for a in range(k):
         if _finite3(_v(p, body[a])):
             present |= 1 << a
-    R = st[3:12]
-    T = st[12:12 + 3 * k].reshape(k, 3)
+    zero = (0.0, 0.0, 0.0)
     if st[0] == 0.0:
-        for a in range(k):
-            for i in range(3):
-                out[a, i] = p[body[a], i]
-        if present == (1 << k) - 1:
-            st[0], st[1], st[2] = 1.0, 0.0, t
-            for i in range(9):
-                R[i] = 1.0 if i % 4 == 0 else 0.0
-            for a in range(k):
-                for i in range(3):
-                    T[a, i] = p[body[a], i]
-        return
+        return False, present, zero, zero, 0.0
+    T = st[12:12 + 3 * k].reshape(k, 3)
+    R = st[3:12]
     use = present
-    cP, cT, worst, worst_r, ok = _fit(p, body, T, use, R)
+    cP, cT, worst, worst_r, ss, ok = _fit(p, body, T, use, R)
     count = 0
     for a in range(k):
         if use & (1 << a):
             count += 1
     if ok and worst_r > outlier_m and count >= 4:
         use &= ~(1 << worst)        # a leaping point: fitted again without it
-        cP, cT, worst, worst_r, ok = _fit(p, body, T, use, R)
-    if not ok:
-        for a in range(k):
-            for i in range(3):
-                out[a, i] = p[body[a], i]
+        cP, cT, worst, worst_r, ss, ok = _fit(p, body, T, use, R)
+    return ok, use, cP, cT, ss
+
+
+@_compiled()
+def _template_update(p, body, t, tau_s, st, fitted, use, cP):
+    """The template's shape follows the fitted body slowly: a running mean at first, then an
+    exponential memory of ``tau_s``; it starts from the first frame with every point."""
+    k = len(body)
+    T = st[12:12 + 3 * k].reshape(k, 3)
+    if st[0] == 0.0:
+        if use == (1 << k) - 1:
+            st[0], st[1], st[2] = 1.0, 0.0, t
+            for i in range(9):
+                st[3 + i] = 1.0 if i % 4 == 0 else 0.0
+            for a in range(k):
+                for i in range(3):
+                    T[a, i] = p[body[a], i]
         return
+    if not fitted:
+        return
+    R = st[3:12]
+    cT = (0.0, 0.0, 0.0)
+    count = 0
     for a in range(k):
-        fitted = _add(cP, _rotate(R, _sub((T[a, 0], T[a, 1], T[a, 2]), cT)))
-        out[a, 0], out[a, 1], out[a, 2] = fitted
-    # The shape follows slowly: a running mean at first, then an exponential memory of tau_s.
+        if use & (1 << a):
+            count += 1
+            cT = _add(cT, _row(T, a))
+    cT = _mul(cT, 1.0 / count)
     dt = max(t - st[2], 0.0)
     st[1] += 1.0
     st[2] = t
@@ -356,31 +390,196 @@ def _template_step(p, body, t, tau_s, outlier_m, st, out):
                 T[a, i] += beta * (local[i] - T[a, i])
 
 
+@_compiled(inline="always")
+def _inertia(T, k, use, cT):
+    """``sum (|r|^2 I - r r^T)`` of the template points ``r = T_a - cT`` in ``use``, as
+    (xx, yy, zz, xy, xz, yz)."""
+    xx = yy = zz = xy = xz = yz = 0.0
+    for a in range(k):
+        if use & (1 << a):
+            r = _sub(_row(T, a), cT)
+            xx += r[1] * r[1] + r[2] * r[2]
+            yy += r[0] * r[0] + r[2] * r[2]
+            zz += r[0] * r[0] + r[1] * r[1]
+            xy -= r[0] * r[1]
+            xz -= r[0] * r[2]
+            yz -= r[1] * r[2]
+    return xx, yy, zz, xy, xz, yz
+
+
+@_compiled(inline="always")
+def _inverse_sym(s):
+    """Inverse of the symmetric 3x3 (xx, yy, zz, xy, xz, yz), as a row-major 9-tuple."""
+    xx, yy, zz, xy, xz, yz = s
+    c00, c11, c22 = yy * zz - yz * yz, xx * zz - xz * xz, xx * yy - xy * xy
+    c01, c02, c12 = xz * yz - xy * zz, xy * yz - xz * yy, xy * xz - xx * yz
+    det = xx * c00 + xy * c01 + xz * c02
+    f = 1.0 / det
+    return (c00 * f, c01 * f, c02 * f, c01 * f, c11 * f, c12 * f, c02 * f, c12 * f, c22 * f)
+
+
+@_compiled(inline="always")
+def _mat3(A, B):
+    """Row-major 3x3 product of 9-tuples."""
+    return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
+            A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
+            A[3] * B[0] + A[4] * B[3] + A[5] * B[6], A[3] * B[1] + A[4] * B[4] + A[5] * B[7],
+            A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
+            A[6] * B[0] + A[7] * B[3] + A[8] * B[6], A[6] * B[1] + A[7] * B[4] + A[8] * B[7],
+            A[6] * B[2] + A[7] * B[5] + A[8] * B[8])
+
+
+@_compiled(inline="always")
+def _log_rotation(R):
+    """Rotation vector of the row-major rotation 9-tuple ``R``."""
+    w = (R[7] - R[5], R[2] - R[6], R[3] - R[1])
+    s = 0.5 * _norm(w)
+    angle = math.atan2(s, 0.5 * (R[0] + R[4] + R[8] - 1.0))
+    return _mul(w, 0.5 * angle / s if s > 1e-12 else 0.5)
+
+
+@_compiled(inline="always")
+def _exp_rotation(b):
+    """Row-major rotation 9-tuple of the rotation vector ``b`` (Rodrigues)."""
+    angle = _norm(b)
+    if angle < 1e-12:
+        return (1.0, -b[2], b[1], b[2], 1.0, -b[0], -b[1], b[0], 1.0)
+    x, y, z = _mul(b, 1.0 / angle)
+    c, s = math.cos(angle), math.sin(angle)
+    v = 1.0 - c
+    return (c + x * x * v, x * y * v - z * s, x * z * v + y * s,
+            x * y * v + z * s, c + y * y * v, y * z * v - x * s,
+            x * z * v - y * s, y * z * v + x * s, c + z * z * v)
+
+
+@_compiled()
+def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw):
+    """Diagonal of the covariance of a body's bend ``log(R_W^T R_B)`` per unit point variance:
+    diag(Jb^-1 + Jw^-1 - Jb^-1 X Jw^-1 - (Jb^-1 X Jw^-1)^T) with the inertias J of the two
+    fits and X = sum over their shared points of (r_b . r_w) I - r_w r_b^T (the
+    linearised Kabsch fits, docs/mapping.md)."""
+    x0 = x1 = x2 = x3 = x4 = x5 = x6 = x7 = x8 = 0.0
+    for a in range(kb):
+        wa = in_whole[a]
+        if use_b & (1 << a) and use_w & (1 << wa):
+            rb = _sub(_row(Tb, a), cTb)
+            rw = _sub(_row(Tw, wa), cTw)
+            d = _dot(rb, rw)
+            x0 += d - rw[0] * rb[0]
+            x1 -= rw[0] * rb[1]
+            x2 -= rw[0] * rb[2]
+            x3 -= rw[1] * rb[0]
+            x4 += d - rw[1] * rb[1]
+            x5 -= rw[1] * rb[2]
+            x6 -= rw[2] * rb[0]
+            x7 -= rw[2] * rb[1]
+            x8 += d - rw[2] * rb[2]
+    M = _mat3(_mat3(iJb, (x0, x1, x2, x3, x4, x5, x6, x7, x8)), iJw)
+    return (iJb[0] + iJw[0] - 2.0 * M[0], iJb[4] + iJw[4] - 2.0 * M[4],
+            iJb[8] + iJw[8] - 2.0 * M[8])
+
+
+@_compiled()
+def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2):
+    """The body's rotation with its bend relative to the whole torso shrunk towards the bend's
+    running mean: per axis by S / (S + C), C the bend's noise variance (``noise`` times the
+    point variance ``sigma2``) and S = max(running variance - C, 0) the variance of the real
+    bend (an empirical-Bayes estimate: where the measured bend varies no more than noise does,
+    the whole torso's long baselines decide). Updates the running mean and variance in
+    ``stats`` (6) with weight ``alpha``; returns the rotation (row-major 9-tuple)."""
+    R_wt = (R_w[0], R_w[3], R_w[6], R_w[1], R_w[4], R_w[7], R_w[2], R_w[5], R_w[8])
+    bend = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
+                                      R_b[7], R_b[8])))
+    shrunk = [0.0, 0.0, 0.0]
+    full = True
+    for i in range(3):
+        d = bend[i] - stats[i]
+        stats[i] += alpha * d
+        stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
+        c = noise[i] * sigma2
+        s = max(stats[3 + i] - c, 0.0)
+        w = s / (s + c) if c > 0.0 else 1.0
+        if w < 1.0:
+            full = False
+        shrunk[i] = stats[i] + w * (bend[i] - stats[i])
+    if full:
+        return (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6], R_b[7], R_b[8])
+    return _mat3((R_w[0], R_w[1], R_w[2], R_w[3], R_w[4], R_w[5], R_w[6], R_w[7], R_w[8]),
+                 _exp_rotation((shrunk[0], shrunk[1], shrunk[2])))
+
+
+@_compiled(inline="always")
+def _put_fitted(q, body, T, cP, cT, R):
+    for a in range(len(body)):
+        f = _add(cP, _rotate(R, _sub(_row(T, a), cT)))
+        q[body[a], 0], q[body[a], 1], q[body[a], 2] = f
+
+
 # --------------------------------------------------------------------------------------------
 # One frame
 
 @_compiled()
-def _torso_points(p, t, params, state):
-    """``(25, 3)``: the points the torso frames are built from (the template's fitted torso
-    points where it runs, the measured ones elsewhere)."""
-    if params[P_TEMPLATE] == 0.0:
+def _torso_points(p, t, params, state, variant, q):
+    """The points the torso frames are built from, into ``q (25, 3)``: the segmented torso's
+    fitted torso points where the template runs, the measured points elsewhere. Returns
+    ``q`` or ``p`` (no template)."""
+    if params[P_TEMPLATE] == 0.0 or variant != SEGMENTED:
         return p
-    q = p.copy()
+    for j in range(p.shape[0]):
+        q[j, 0], q[j, 1], q[j, 2] = p[j, 0], p[j, 1], p[j, 2]
     tau, outlier = params[P_TAU], params[P_OUTLIER]
-    upper = np.empty((len(UPPER_BODY), 3))
-    lower = np.empty((len(LOWER_BODY), 3))
-    _template_step(p, UPPER_BODY, t, tau, outlier, state[S_UPPER:S_LOWER], upper)
-    _template_step(p, LOWER_BODY, t, tau, outlier, state[S_LOWER:STATE_SIZE], lower)
-    for a in range(len(UPPER_BODY)):
-        for i in range(3):
-            q[UPPER_BODY[a], i] = upper[a, i]
-    for a in range(len(LOWER_BODY)):
-        for i in range(3):
-            q[LOWER_BODY[a], i] = lower[a, i]
-    for i in range(3):             # SpineMid belongs to both bodies: the mean of the two fits
-        u, w = upper[0, i], lower[1, i]
-        q[SPINE_MID, i] = 0.5 * (u + w) if math.isfinite(u) and math.isfinite(w) else (
-            u if math.isfinite(u) else w)
+    su, sl, sw = state[S_UPPER:S_LOWER], state[S_LOWER:S_WHOLE], state[S_WHOLE:S_BEND]
+    ku, kl, kw = len(UPPER_BODY), len(LOWER_BODY), len(WHOLE_BODY)
+    Tu, Tl = su[12:12 + 3 * ku].reshape(ku, 3), sl[12:12 + 3 * kl].reshape(kl, 3)
+    Tw = sw[12:12 + 3 * kw].reshape(kw, 3)
+    ok_u, use_u, cPu, cTu, ss_u = _template_fit(p, UPPER_BODY, outlier, su)
+    ok_l, use_l, cPl, cTl, ss_l = _template_fit(p, LOWER_BODY, outlier, sl)
+    Ru = (su[3], su[4], su[5], su[6], su[7], su[8], su[9], su[10], su[11])
+    Rl = (sl[3], sl[4], sl[5], sl[6], sl[7], sl[8], sl[9], sl[10], sl[11])
+    if params[P_SHRINK] != 0.0 and ok_u and ok_l:
+        ok_w, use_w, cPw, cTw, ss_w = _template_fit(p, WHOLE_BODY, outlier, sw)
+        bend = state[S_BEND:STATE_SIZE]
+        if ok_w:
+            # The points' variance from the two bodies' residuals (12 parameters fitted).
+            n_u, n_l = 0, 0
+            for a in range(ku):
+                n_u += (use_u >> a) & 1
+            for a in range(kl):
+                n_l += (use_l >> a) & 1
+            dof = 3 * (n_u + n_l) - 12
+            dt = max(t - bend[1], 0.0)
+            bend[0] += 1.0
+            bend[1] = t
+            alpha = max(dt / (tau + dt), 1.0 / bend[0])
+            if dof > 0:
+                bend[2] += alpha * ((ss_u + ss_l) / dof - bend[2])
+            sigma2 = bend[2]
+            if sigma2 > SHRINK_MIN_VARIANCE_M2:
+                iJw = _inverse_sym(_inertia(Tw, kw, use_w, cTw))
+                Rw = (sw[3], sw[4], sw[5], sw[6], sw[7], sw[8], sw[9], sw[10], sw[11])
+                noise_u = _bend_noise(Tu, ku, use_u, cTu, Tw, use_w, cTw, UPPER_IN_WHOLE,
+                                      _inverse_sym(_inertia(Tu, ku, use_u, cTu)), iJw)
+                noise_l = _bend_noise(Tl, kl, use_l, cTl, Tw, use_w, cTw, LOWER_IN_WHOLE,
+                                      _inverse_sym(_inertia(Tl, kl, use_l, cTl)), iJw)
+                Ru = _shrunk_rotation(Rw, Ru, noise_u, bend[3:9], alpha, sigma2)
+                Rl = _shrunk_rotation(Rw, Rl, noise_l, bend[9:15], alpha, sigma2)
+        _template_update(p, WHOLE_BODY, t, tau, sw, ok_w, use_w, cPw)
+    elif params[P_SHRINK] != 0.0:     # the whole torso's shape keeps up all the same
+        ok_w, use_w, cPw, cTw, ss_w = _template_fit(p, WHOLE_BODY, outlier, sw)
+        _template_update(p, WHOLE_BODY, t, tau, sw, ok_w, use_w, cPw)
+    # SpineMid belongs to both bodies: the mean of the two fits (or of a fit and the
+    # measured point where only one body is fitted).
+    u = _add(cPu, _rotate(Ru, _sub(_row(Tu, 0), cTu))) if ok_u else _v(p, SPINE_MID)
+    w = _add(cPl, _rotate(Rl, _sub(_row(Tl, 1), cTl))) if ok_l else _v(p, SPINE_MID)
+    if ok_u:
+        _put_fitted(q, UPPER_BODY, Tu, cPu, cTu, Ru)
+    if ok_l:
+        _put_fitted(q, LOWER_BODY, Tl, cPl, cTl, Rl)
+    for i in range(3):
+        q[SPINE_MID, i] = 0.5 * (u[i] + w[i]) if math.isfinite(u[i]) and math.isfinite(w[i]) \
+            else (u[i] if math.isfinite(u[i]) else w[i])
+    _template_update(p, UPPER_BODY, t, tau, su, ok_u, use_u, cPu)
+    _template_update(p, LOWER_BODY, t, tau, sl, ok_l, use_l, cPl)
     return q
 
 
@@ -531,7 +730,7 @@ def _side(p, side, upper, lower, params, state, angles, weights, frames_out):
 
 
 @_compiled()
-def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
+def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scratch):
     """GA-LVVJ of one frame.
 
     Args:
@@ -542,11 +741,12 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
         state: :data:`STATE_SIZE` floats carried from frame to frame (:func:`initial_state`).
         angles, weights: ``(25,)`` out, canonical order (constant joints 0 with weight 1).
         frames_out: ``(9, 3, 3)`` out, the frames of ``mapping._FRAME_KEYS`` (columns = axes).
+        scratch: ``(25, 3)`` floats the step may overwrite (the torso template's points).
     """
     for i in range(N_CANONICAL):
         angles[i] = 0.0
         weights[i] = 1.0
-    q = _torso_points(p, t, params, state)
+    q = _torso_points(p, t, params, state, variant, scratch)
     ds = params[P_DEGENERATE]
     lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, _LEFT_UPPER, lu)
@@ -573,14 +773,15 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
 def galvvj_batch(points, times, variant, params, state, angles, weights, frames_out):
     """:func:`galvvj_step` over ``points (n, 25, 3)``, into ``(n, 25)``, ``(n, 25)``,
     ``(n, 9, 3, 3)``; ``state`` is carried in and left at the last frame."""
+    scratch = np.empty((points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
-                    frames_out[k])
+                    frames_out[k], scratch)
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the step, outside any timed region."""
-    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06])
+    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0])
     points = np.zeros((2, 25, 3))
     points[:, :, 1] = np.arange(25)[None] * 0.01
     for variant in (SEGMENTED, SINGLE, WORLD):
@@ -683,9 +884,10 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
               offset, lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
               turn_rad, tstate, angles, weights, frames_out, human, target, limited, held):
     """:func:`galvvj_step` and :func:`targets_step` over every frame (``map_session``)."""
+    scratch = np.empty((points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
-                    frames_out[k])
+                    frames_out[k], scratch)
         targets_step(angles[k], points[k], face[k], hands[k], use_face, canon, sign, offset,
                      lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
                      turn_rad, tstate, human[k], target[k], limited[k], held[k])
@@ -693,27 +895,52 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
 
 # --------------------------------------------------------------------------------------------
 # One frame for a per-frame caller: everything in two flat buffers, so that a call from Python
-# checks few arguments (numba's dispatch costs about a microsecond per handful of them)
+# checks few arguments (numba's dispatch costs a few hundred nanoseconds per argument, and
+# boxing a returned array a microsecond: the targets go into the caller's array instead)
+
+#: ``ints`` header of :func:`pack_frame_context`, by position.
+_I_VARIANT, _I_COLUMNS, _I_LINKS, _I_WIDTH, _I_HOLD_INFERRED = range(5)
+_I_HEADER = 5
+_N_POINTS = len(JOINT_INDEX)
+
 
 def pack_frame_context(variant, params, state, canon, sign, offset, lower, upper, kind,
-                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate):
+                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
+                       hold_inferred=False):
     """``(floats, ints)``: the arguments of :func:`galvvj_step` and :func:`targets_step` that
-    stay from frame to frame, in the layout :func:`frame_step` reads."""
+    stay from frame to frame, their state and every scratch array of a step, in the layout
+    :func:`frame_step` reads. ``hold_inferred``: inferred points are not used (the "hold"
+    policy)."""
     columns, n_links, width = len(canon), len(link_a), joint_links.shape[1]
-    ints = np.concatenate([[variant, columns, n_links, width], canon, kind, periodic, link_a,
-                           link_b, joint_links.ravel()]).astype(np.int64)
-    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + 2 * columns + N_CANONICAL)
+    flags = np.zeros(columns + N_CANONICAL)             # limited, held (as 0/1)
+    ints = np.concatenate([[variant, columns, n_links, width, int(hold_inferred)], canon, kind,
+                           periodic, link_a, link_b, joint_links.ravel(), flags]).astype(np.int64)
+    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 2 * 3 * _N_POINTS)
     floats = np.concatenate([params, [max_jump, turn_rad], sign, offset, lower, upper, state,
                              tstate, scratch]).astype(np.float64)
     return floats, ints
 
 
+_NO_FACE = np.full(3, np.nan)
+_UNKNOWN_HANDS = np.zeros(2, dtype=np.int8)
+
+
 @_compiled()
-def frame_step(points, t, face, hands, use_face, floats, ints, out):
+def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     """:func:`galvvj_step` and :func:`targets_step` of one frame, their fixed arguments and
-    state in the buffers of :func:`pack_frame_context`; the targets into ``out``."""
-    variant, columns, n_links, width = ints[0], ints[1], ints[2], ints[3]
-    o = 4
+    state in the buffers of :func:`pack_frame_context`; the targets into ``out``.
+
+    ``joint_state`` (Kinect tracking states, 2 tracked, 1 inferred), ``hand_state`` (left,
+    right) and ``face`` (pitch, yaw, roll) may each be None: every finite point tracked, both
+    hands unknown, no face angles. Returns False (and computes nothing) where ``points`` is
+    not ``(25, 3)`` or ``out`` has not one value per target.
+    """
+    variant, columns, n_links, width = ints[_I_VARIANT], ints[_I_COLUMNS], ints[_I_LINKS], \
+        ints[_I_WIDTH]
+    if (points.shape[0] != _N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
+            or (joint_state is not None and joint_state.shape[0] != _N_POINTS)):
+        return False
+    o = _I_HEADER
     canon = ints[o:o + columns]
     kind = ints[o + columns:o + 2 * columns]
     periodic = ints[o + 2 * columns:o + 3 * columns] != 0
@@ -722,6 +949,9 @@ def frame_step(points, t, face, hands, use_face, floats, ints, out):
     link_b = ints[o + n_links:o + 2 * n_links]
     o += 2 * n_links
     joint_links = ints[o:o + N_CANONICAL * width].reshape(N_CANONICAL, width)
+    o += N_CANONICAL * width
+    limited = ints[o:o + columns]
+    held = ints[o + columns:o + columns + N_CANONICAL]
     params = floats[0:N_PARAMS]
     max_jump, turn_rad = floats[N_PARAMS], floats[N_PARAMS + 1]
     o = N_PARAMS + 2
@@ -741,10 +971,29 @@ def frame_step(points, t, face, hands, use_face, floats, ints, out):
     frames = floats[o:o + 9 * N_FRAMES].reshape(N_FRAMES, 3, 3)
     o += 9 * N_FRAMES
     human = floats[o:o + columns]
-    limited = np.zeros(columns, dtype=np.bool_)
-    held = np.zeros(N_CANONICAL, dtype=np.bool_)
-    galvvj_step(points, t, variant, params, state, angles, weights, frames)
-    targets_step(angles, points, face, hands, use_face, canon, sign, offset, lower, upper, kind,
-                 periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human, out,
-                 limited, held)
-    return out
+    o += columns
+    scratch = floats[o:o + 3 * _N_POINTS].reshape(_N_POINTS, 3)
+    o += 3 * _N_POINTS
+    p = points
+    if joint_state is not None:
+        # Untracked points (and inferred ones under the "hold" policy) are not used.
+        p = floats[o:o + 3 * _N_POINTS].reshape(_N_POINTS, 3)
+        lowest = 2 if ints[_I_HOLD_INFERRED] != 0 else 1
+        for j in range(_N_POINTS):
+            usable = joint_state[j] >= lowest
+            for i in range(3):
+                p[j, i] = points[j, i] if usable else NAN
+    galvvj_step(p, t, variant, params, state, angles, weights, frames, scratch)
+    if face is None:
+        face_values, use_face = _NO_FACE, False
+    else:
+        face_values, use_face = face, True
+    if hand_state is None:
+        targets_step(angles, p, face_values, _UNKNOWN_HANDS, use_face, canon, sign, offset,
+                     lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
+                     turn_rad, tstate, human, out, limited, held)
+    else:
+        targets_step(angles, p, face_values, hand_state, use_face, canon, sign, offset, lower,
+                     upper, kind, periodic, link_a, link_b, joint_links, max_jump, turn_rad,
+                     tstate, human, out, limited, held)
+    return True
