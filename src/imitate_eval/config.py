@@ -52,6 +52,18 @@ class MappingConfig:
                                            "running mean as far as the fits' residual noise "
                                            "explains its variation (false: each body's own "
                                            "fit)")
+    limb_fit: bool = _spec(True,
+                           doc="with the torso template: each arm and leg (shoulder, elbow, "
+                               "wrist; hip, knee, ankle) is fitted, by least squares, to its "
+                               "bones' running lengths, a bone whose length leaps more than "
+                               "limb_outlier_m leaves its point out for that frame (false: the "
+                               "measured limb points)")
+    limb_length_tau_s: float = _spec(10.0, 0.01, 1e6,
+                                     doc="the limb fit's bone lengths are averaged over about "
+                                         "this long")
+    limb_outlier_m: float = _spec(0.05, 0.001, 10.0,
+                                  doc="a limb point whose bone is this much longer or shorter "
+                                      "than its running length is a leaping error")
     inferred_policy: str = _spec("use", choices=("use", "hold"),
                                  doc="inferred joints: 'use' them (flagged) or 'hold' the last "
                                      "value as for untracked joints")

@@ -310,6 +310,10 @@ class AngleRules:
     template_tau_s: float = 3.0
     outlier_m: float = 0.06
     bend_shrinkage: bool = True
+    limb_fit: bool = True
+    limb_tau_s: float = 10.0
+    limb_outlier_m: float = 0.05
+    limb_anchor: bool = True
 
     @classmethod
     def from_config(cls, mapping: MappingConfig) -> AngleRules:
@@ -321,19 +325,24 @@ class AngleRules:
                    torso_template=mapping.temporal_filter == "torso-template",
                    template_tau_s=mapping.torso_template_tau_s,
                    outlier_m=mapping.torso_outlier_m,
-                   bend_shrinkage=mapping.torso_bend_shrinkage)
+                   bend_shrinkage=mapping.torso_bend_shrinkage,
+                   limb_fit=mapping.limb_fit and mapping.temporal_filter == "torso-template",
+                   limb_tau_s=mapping.limb_length_tau_s, limb_outlier_m=mapping.limb_outlier_m)
 
     def params(self) -> np.ndarray:
         """The kernel's parameter array (``mapping_kernels.P_*``)."""
         return np.array([self.degenerate_sin, self.ill_sin, self.well_sin,
                          self.max_hyperextension_rad, 1.0 if self.torso_template else 0.0,
                          self.template_tau_s, self.outlier_m,
-                         1.0 if self.bend_shrinkage else 0.0])
+                         1.0 if self.bend_shrinkage else 0.0,
+                         1.0 if self.limb_fit and self.torso_template else 0.0,
+                         self.limb_tau_s, self.limb_outlier_m,
+                         1.0 if self.limb_anchor else 0.0])
 
 
 #: The plain per-frame formulas (``[mapping] temporal_filter = "none"``): no blending, no torso
 #: template.
-PER_FRAME_RULES = AngleRules(ill_sin=0.0, well_sin=0.0, torso_template=False)
+PER_FRAME_RULES = AngleRules(ill_sin=0.0, well_sin=0.0, torso_template=False, limb_fit=False)
 
 _VARIANT_CODE = {"segmented": kernels.SEGMENTED, "single": kernels.SINGLE,
                  "world": kernels.WORLD}

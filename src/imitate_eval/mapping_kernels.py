@@ -91,7 +91,8 @@ _THIGH = (7, 8)
 
 #: Parameters (``params`` array of :func:`galvvj_step`), by position.
 P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER, P_SHRINK = range(8)
-N_PARAMS = 8
+P_LIMB, P_LIMB_TAU, P_LIMB_OUTLIER, P_LIMB_ANCHOR = range(8, 12)
+N_PARAMS = 12
 
 TRIVIAL_M = 1e-12        # a link shorter than this is missing
 NAN = math.nan
@@ -106,7 +107,10 @@ S_WHOLE = S_LOWER + 12 + 3 * len(LOWER_BODY)
 # The bend shrinkage: frames, time of the last, the points' variance, then per body (upper,
 # lower) the running mean and variance of its bend (3 + 3).
 S_BEND = S_WHOLE + 12 + 3 * len(WHOLE_BODY)
-STATE_SIZE = S_BEND + 15
+# The limb chains (left arm, right arm, left leg, right leg): frames, time of the last, the
+# running lengths of the two bones.
+S_LIMB = S_BEND + 15
+STATE_SIZE = S_LIMB + 4 * 4
 
 
 def initial_state(initial_angles: np.ndarray) -> np.ndarray:
@@ -583,6 +587,98 @@ def _torso_points(p, t, params, state, variant, q):
     return q
 
 
+#: The limb chains of the limb fit: root (a torso point), middle, end (Kinect joints).
+LIMB_CHAINS = np.array([[SHOULDER[0], ELBOW[0], WRIST[0]], [SHOULDER[1], ELBOW[1], WRIST[1]],
+                        [HIP[0], KNEE[0], ANKLE[0]], [HIP[1], KNEE[1], ANKLE[1]]])
+#: Alternations of the limb fit (each a projection of both points): the fit's fixed point is
+#: reached to ~1e-6 m after two, and the result moves by less than 1e-9 rad after three.
+LIMB_FIT_STEPS = 4
+
+
+@_compiled(inline="always")
+def _on_sphere(centre, point, radius):
+    """The point at ``radius`` from ``centre`` nearest ``point`` (``point`` itself when it is
+    the centre)."""
+    d = _sub(point, centre)
+    length = _norm(d)
+    if not length > 0.0:
+        return point
+    return _add(centre, _mul(d, radius / length))
+
+
+@_compiled()
+def _limb_points(p, q, t, variant, params, state, out):
+    """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
+    each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
+    where the limb fit runs (``P_LIMB``, segmented torso).
+
+    A bone is rigid, so a measured bone length that differs from its running mean is error:
+    the middle and end points are moved to the nearest points (least squares over both) at
+    which the bones have their running lengths, the root fixed (the torso template's point with
+    ``P_LIMB_ANCHOR``). The fit's fixed point is where the middle point is the mean of its
+    measurement and of the end point's measurement less the forearm (or tibia), projected on
+    the sphere about the root: alternating the two projections reaches it. A middle or end
+    point whose bone is more than ``P_LIMB_OUTLIER`` off its running length is a leaping error:
+    it is left out (NaN, the angles it decides keep their values) and its bone's mean is not
+    updated. The running lengths average over ``P_LIMB_TAU`` (an arithmetic mean at first), so
+    an ideal skeleton, whose bones never change, is left exactly where it is. Returns ``out``
+    or ``p`` (no limb fit).
+    """
+    if params[P_LIMB] == 0.0 or variant != SEGMENTED:
+        return p
+    for j in range(p.shape[0]):
+        out[j, 0], out[j, 1], out[j, 2] = p[j, 0], p[j, 1], p[j, 2]
+    tau, outlier = params[P_LIMB_TAU], params[P_LIMB_OUTLIER]
+    anchored = params[P_LIMB_ANCHOR] != 0.0
+    for c in range(4):
+        root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
+        st = state[S_LIMB + 4 * c:S_LIMB + 4 * c + 4]
+        root = _v(q, root_j) if anchored and _finite3(_v(q, root_j)) else _v(p, root_j)
+        mid, end = _v(p, mid_j), _v(p, end_j)
+        if anchored:
+            out[root_j, 0], out[root_j, 1], out[root_j, 2] = root
+        have_mid = _finite3(root) and _finite3(mid)
+        have_end = _finite3(end) and _finite3(mid)
+        len1 = _norm(_sub(mid, root)) if have_mid else NAN
+        len2 = _norm(_sub(end, mid)) if have_end else NAN
+        seen = st[0] > 0.0
+        mid_ok = have_mid and (not seen or abs(len1 - st[2]) <= outlier)
+        # A leaping middle point also stretches the second bone: judge the end only with it.
+        end_ok = have_end and mid_ok and (not seen or abs(len2 - st[3]) <= outlier)
+        if have_mid and not mid_ok:
+            out[mid_j, 0] = out[mid_j, 1] = out[mid_j, 2] = NAN
+        if have_end and not end_ok and mid_ok:
+            out[end_j, 0] = out[end_j, 1] = out[end_j, 2] = NAN
+        if not (mid_ok and end_ok):
+            continue
+        # Both bones measured and plausible: the running lengths, then the fit.
+        if not seen:
+            st[0], st[1], st[2], st[3] = 1.0, t, len1, len2
+        else:
+            dt = max(t - st[1], 0.0)
+            st[0] += 1.0
+            st[1] = t
+            beta = max(dt / (tau + dt), 1.0 / st[0])
+            st[2] += beta * (len1 - st[2])
+            st[3] += beta * (len2 - st[3])
+        a, b = st[2], st[3]
+        m, e = mid, end
+        for _ in range(LIMB_FIT_STEPS):
+            m = _on_sphere(root, m, a)
+            e = _on_sphere(m, end, b)
+            d = _sub(e, m)
+            d_len = _norm(d)
+            if not d_len > 0.0:
+                break
+            target = _mul(_add(mid, _sub(end, _mul(d, b / d_len))), 0.5)
+            m = target
+        m = _on_sphere(root, m, a)
+        e = _on_sphere(m, end, b)
+        out[mid_j, 0], out[mid_j, 1], out[mid_j, 2] = m
+        out[end_j, 0], out[end_j, 1], out[end_j, 2] = e
+    return out
+
+
 @_compiled()
 def _single_frame(q, ds):
     return _torso_frame(_sub(_v(q, SPINE_SHOULDER), _v(q, SPINE_BASE)),
@@ -741,12 +837,14 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scrat
         state: :data:`STATE_SIZE` floats carried from frame to frame (:func:`initial_state`).
         angles, weights: ``(25,)`` out, canonical order (constant joints 0 with weight 1).
         frames_out: ``(9, 3, 3)`` out, the frames of ``mapping._FRAME_KEYS`` (columns = axes).
-        scratch: ``(25, 3)`` floats the step may overwrite (the torso template's points).
+        scratch: ``(50, 3)`` floats the step may overwrite (the torso template's points, then
+            the limb fit's).
     """
     for i in range(N_CANONICAL):
         angles[i] = 0.0
         weights[i] = 1.0
-    q = _torso_points(p, t, params, state, variant, scratch)
+    q = _torso_points(p, t, params, state, variant, scratch[:_N_POINTS])
+    p = _limb_points(p, q, t, variant, params, state, scratch[_N_POINTS:])
     ds = params[P_DEGENERATE]
     lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, _LEFT_UPPER, lu)
@@ -773,7 +871,7 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scrat
 def galvvj_batch(points, times, variant, params, state, angles, weights, frames_out):
     """:func:`galvvj_step` over ``points (n, 25, 3)``, into ``(n, 25)``, ``(n, 25)``,
     ``(n, 9, 3, 3)``; ``state`` is carried in and left at the last frame."""
-    scratch = np.empty((points.shape[1], 3))
+    scratch = np.empty((2 * points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
                     frames_out[k], scratch)
@@ -781,7 +879,7 @@ def galvvj_batch(points, times, variant, params, state, angles, weights, frames_
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the step, outside any timed region."""
-    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0])
+    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.05, 1.0])
     points = np.zeros((2, 25, 3))
     points[:, :, 1] = np.arange(25)[None] * 0.01
     for variant in (SEGMENTED, SINGLE, WORLD):
@@ -884,7 +982,7 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
               offset, lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
               turn_rad, tstate, angles, weights, frames_out, human, target, limited, held):
     """:func:`galvvj_step` and :func:`targets_step` over every frame (``map_session``)."""
-    scratch = np.empty((points.shape[1], 3))
+    scratch = np.empty((2 * points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
                     frames_out[k], scratch)
@@ -915,7 +1013,7 @@ def pack_frame_context(variant, params, state, canon, sign, offset, lower, upper
     flags = np.zeros(columns + N_CANONICAL)             # limited, held (as 0/1)
     ints = np.concatenate([[variant, columns, n_links, width, int(hold_inferred)], canon, kind,
                            periodic, link_a, link_b, joint_links.ravel(), flags]).astype(np.int64)
-    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 2 * 3 * _N_POINTS)
+    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 3 * 3 * _N_POINTS)
     floats = np.concatenate([params, [max_jump, turn_rad], sign, offset, lower, upper, state,
                              tstate, scratch]).astype(np.float64)
     return floats, ints
@@ -972,8 +1070,8 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     o += 9 * N_FRAMES
     human = floats[o:o + columns]
     o += columns
-    scratch = floats[o:o + 3 * _N_POINTS].reshape(_N_POINTS, 3)
-    o += 3 * _N_POINTS
+    scratch = floats[o:o + 6 * _N_POINTS].reshape(2 * _N_POINTS, 3)
+    o += 6 * _N_POINTS
     p = points
     if joint_state is not None:
         # Untracked points (and inferred ones under the "hold" policy) are not used.
