@@ -73,6 +73,8 @@ NORMAL_POINT_M = 0.15
 
 #: Torso variants, as codes.
 SEGMENTED, SINGLE, WORLD = 0, 1, 2
+#: Kinect points per frame.
+N_POINTS = len(JOINT_INDEX)
 
 #: Canonical joints of the output, in ``mapping.CANONICAL_JOINTS`` order: per side the shoulder
 #: pitch and roll, elbow yaw and roll, wrist yaw, hand, (left only) hip yaw-pitch, hip roll and
@@ -680,6 +682,29 @@ def _limb_points(p, q, t, variant, params, state, out):
 
 
 @_compiled()
+def step_points(p, t, variant, params, state, scratch):
+    """The points of one frame's step: ``(q, pl)``, the points the torso frames are built from
+    (:func:`_torso_points`) and those the limb vectors are read from (:func:`_limb_points`);
+    ``scratch (50, 3)`` holds them where they are not ``p`` itself."""
+    q = _torso_points(p, t, params, state, variant, scratch[:N_POINTS])
+    return q, _limb_points(p, q, t, variant, params, state, scratch[N_POINTS:])
+
+
+@_compiled()
+def usable_points(points, joint_state, hold_inferred, out):
+    """``points`` with the points the Kinect did not track (and, with ``hold_inferred``, those
+    it only inferred) set to NaN, into ``out``; ``points`` itself without ``joint_state``."""
+    if joint_state is None:
+        return points
+    lowest = 2 if hold_inferred else 1
+    for j in range(points.shape[0]):
+        usable = joint_state[j] >= lowest
+        for i in range(3):
+            out[j, i] = points[j, i] if usable else NAN
+    return out
+
+
+@_compiled()
 def _single_frame(q, ds):
     return _torso_frame(_sub(_v(q, SPINE_SHOULDER), _v(q, SPINE_BASE)),
                         _sub(_v(q, SHOULDER[0]), _v(q, SHOULDER[1])), 1.0, ds)
@@ -843,8 +868,7 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scrat
     for i in range(N_CANONICAL):
         angles[i] = 0.0
         weights[i] = 1.0
-    q = _torso_points(p, t, params, state, variant, scratch[:_N_POINTS])
-    p = _limb_points(p, q, t, variant, params, state, scratch[_N_POINTS:])
+    q, p = step_points(p, t, variant, params, state, scratch)
     ds = params[P_DEGENERATE]
     lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, _LEFT_UPPER, lu)
@@ -999,7 +1023,6 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
 #: ``ints`` header of :func:`pack_frame_context`, by position.
 _I_VARIANT, _I_COLUMNS, _I_LINKS, _I_WIDTH, _I_HOLD_INFERRED = range(5)
 _I_HEADER = 5
-_N_POINTS = len(JOINT_INDEX)
 
 
 def pack_frame_context(variant, params, state, canon, sign, offset, lower, upper, kind,
@@ -1013,10 +1036,40 @@ def pack_frame_context(variant, params, state, canon, sign, offset, lower, upper
     flags = np.zeros(columns + N_CANONICAL)             # limited, held (as 0/1)
     ints = np.concatenate([[variant, columns, n_links, width, int(hold_inferred)], canon, kind,
                            periodic, link_a, link_b, joint_links.ravel(), flags]).astype(np.int64)
-    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 3 * 3 * _N_POINTS)
+    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 3 * 3 * N_POINTS)
     floats = np.concatenate([params, [max_jump, turn_rad], sign, offset, lower, upper, state,
                              tstate, scratch]).astype(np.float64)
     return floats, ints
+
+
+@_compiled(inline="always")
+def unpack_context(floats, ints, n_slots):
+    """Views of the fixed arguments in a per-frame context (:func:`pack_frame_context`, or
+    ``limb_kernels.pack_robot_context`` with ``n_slots`` angle slots): the targets' columns,
+    links and flags, the parameters and the columns' conversion and limits, and the offset in
+    ``floats`` where the caller's own part (state, scratch) begins."""
+    columns, n_links, width = ints[_I_COLUMNS], ints[_I_LINKS], ints[_I_WIDTH]
+    o = _I_HEADER
+    canon = ints[o:o + columns]
+    kind = ints[o + columns:o + 2 * columns]
+    periodic = ints[o + 2 * columns:o + 3 * columns] != 0
+    o += 3 * columns
+    link_a = ints[o:o + n_links]
+    link_b = ints[o + n_links:o + 2 * n_links]
+    o += 2 * n_links
+    joint_links = ints[o:o + n_slots * width].reshape(n_slots, width)
+    o += n_slots * width
+    limited = ints[o:o + columns]
+    held = ints[o + columns:o + columns + N_CANONICAL]
+    params = floats[0:N_PARAMS]
+    max_jump, turn_rad = floats[N_PARAMS], floats[N_PARAMS + 1]
+    o = N_PARAMS + 2
+    sign = floats[o:o + columns]
+    offset = floats[o + columns:o + 2 * columns]
+    lower = floats[o + 2 * columns:o + 3 * columns]
+    upper = floats[o + 3 * columns:o + 4 * columns]
+    return (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params,
+            max_jump, turn_rad, sign, offset, lower, upper, o + 4 * columns)
 
 
 _NO_FACE = np.full(3, np.nan)
@@ -1033,31 +1086,12 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     hands unknown, no face angles. Returns False (and computes nothing) where ``points`` is
     not ``(25, 3)`` or ``out`` has not one value per target.
     """
-    variant, columns, n_links, width = ints[_I_VARIANT], ints[_I_COLUMNS], ints[_I_LINKS], \
-        ints[_I_WIDTH]
-    if (points.shape[0] != _N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
-            or (joint_state is not None and joint_state.shape[0] != _N_POINTS)):
+    variant, columns, n_links = ints[_I_VARIANT], ints[_I_COLUMNS], ints[_I_LINKS]
+    if (points.shape[0] != N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
+            or (joint_state is not None and joint_state.shape[0] != N_POINTS)):
         return False
-    o = _I_HEADER
-    canon = ints[o:o + columns]
-    kind = ints[o + columns:o + 2 * columns]
-    periodic = ints[o + 2 * columns:o + 3 * columns] != 0
-    o += 3 * columns
-    link_a = ints[o:o + n_links]
-    link_b = ints[o + n_links:o + 2 * n_links]
-    o += 2 * n_links
-    joint_links = ints[o:o + N_CANONICAL * width].reshape(N_CANONICAL, width)
-    o += N_CANONICAL * width
-    limited = ints[o:o + columns]
-    held = ints[o + columns:o + columns + N_CANONICAL]
-    params = floats[0:N_PARAMS]
-    max_jump, turn_rad = floats[N_PARAMS], floats[N_PARAMS + 1]
-    o = N_PARAMS + 2
-    sign = floats[o:o + columns]
-    offset = floats[o + columns:o + 2 * columns]
-    lower = floats[o + 2 * columns:o + 3 * columns]
-    upper = floats[o + 3 * columns:o + 4 * columns]
-    o += 4 * columns
+    (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
+     turn_rad, sign, offset, lower, upper, o) = unpack_context(floats, ints, N_CANONICAL)
     state = floats[o:o + STATE_SIZE]
     o += STATE_SIZE
     t_size = T_LINKS + 4 * n_links + columns
@@ -1070,18 +1104,24 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     o += 9 * N_FRAMES
     human = floats[o:o + columns]
     o += columns
-    scratch = floats[o:o + 6 * _N_POINTS].reshape(2 * _N_POINTS, 3)
-    o += 6 * _N_POINTS
-    p = points
-    if joint_state is not None:
-        # Untracked points (and inferred ones under the "hold" policy) are not used.
-        p = floats[o:o + 3 * _N_POINTS].reshape(_N_POINTS, 3)
-        lowest = 2 if ints[_I_HOLD_INFERRED] != 0 else 1
-        for j in range(_N_POINTS):
-            usable = joint_state[j] >= lowest
-            for i in range(3):
-                p[j, i] = points[j, i] if usable else NAN
+    scratch = floats[o:o + 6 * N_POINTS].reshape(2 * N_POINTS, 3)
+    o += 6 * N_POINTS
+    # Untracked points (and inferred ones under the "hold" policy) are not used.
+    p = usable_points(points, joint_state, ints[_I_HOLD_INFERRED] != 0,
+                      floats[o:o + 3 * N_POINTS].reshape(N_POINTS, 3))
     galvvj_step(p, t, variant, params, state, angles, weights, frames, scratch)
+    frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human, out,
+                  limited, held)
+    return True
+
+
+@_compiled()
+def frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
+                  out, limited, held):
+    """:func:`targets_step` of a per-frame caller, whose ``face`` and ``hand_state`` may be
+    None (no face angles: the head from the points; both hands unknown)."""
     if face is None:
         face_values, use_face = _NO_FACE, False
     else:
@@ -1094,4 +1134,3 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
         targets_step(angles, p, face_values, hand_state, use_face, canon, sign, offset, lower,
                      upper, kind, periodic, link_a, link_b, joint_links, max_jump, turn_rad,
                      tstate, human, out, limited, held)
-    return True
