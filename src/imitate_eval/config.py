@@ -61,9 +61,10 @@ class MappingConfig:
     limb_length_tau_s: float = _spec(10.0, 0.01, 1e6,
                                      doc="the limb fit's bone lengths are averaged over about "
                                          "this long")
-    limb_outlier_m: float = _spec(0.05, 0.001, 10.0,
-                                  doc="a limb point whose bone is this much longer or shorter "
-                                      "than its running length is a leaping error")
+    limb_outlier_m: float = _spec(0.1, 0.001, 10.0,
+                                  doc="a limb point whose bone length is this far off both its "
+                                      "running mean and its last plausible value is a leaping "
+                                      "error")
     inferred_policy: str = _spec("use", choices=("use", "hold"),
                                  doc="inferred joints: 'use' them (flagged) or 'hold' the last "
                                      "value as for untracked joints")

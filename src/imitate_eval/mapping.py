@@ -312,7 +312,7 @@ class AngleRules:
     bend_shrinkage: bool = True
     limb_fit: bool = True
     limb_tau_s: float = 10.0
-    limb_outlier_m: float = 0.05
+    limb_outlier_m: float = 0.1
     limb_anchor: bool = True
 
     @classmethod

@@ -110,9 +110,10 @@ S_WHOLE = S_LOWER + 12 + 3 * len(LOWER_BODY)
 # lower) the running mean and variance of its bend (3 + 3).
 S_BEND = S_WHOLE + 12 + 3 * len(WHOLE_BODY)
 # The limb chains (left arm, right arm, left leg, right leg): frames, time of the last, the
-# running lengths of the two bones.
+# running lengths of the two bones, their lengths in the last plausible frame.
 S_LIMB = S_BEND + 15
-STATE_SIZE = S_LIMB + 4 * 4
+LIMB_STATE = 6
+STATE_SIZE = S_LIMB + 4 * LIMB_STATE
 
 
 def initial_state(initial_angles: np.ndarray) -> np.ndarray:
@@ -592,9 +593,12 @@ def _torso_points(p, t, params, state, variant, q):
 #: The limb chains of the limb fit: root (a torso point), middle, end (Kinect joints).
 LIMB_CHAINS = np.array([[SHOULDER[0], ELBOW[0], WRIST[0]], [SHOULDER[1], ELBOW[1], WRIST[1]],
                         [HIP[0], KNEE[0], ANKLE[0]], [HIP[1], KNEE[1], ANKLE[1]]])
-#: Alternations of the limb fit (each a projection of both points): the fit's fixed point is
-#: reached to ~1e-6 m after two, and the result moves by less than 1e-9 rad after three.
+#: Newton steps of the limb fit: quadratic from the start (the measured middle point on its
+#: sphere), the fixed point is reached to rounding in three or four.
 LIMB_FIT_STEPS = 4
+#: Bone lengths not confirmed by a plausible frame for this long (s) are measured anew: a leap
+#: lasts a frame or two, a length that stays off is the demonstrator's.
+LIMB_RESTART_S = 0.5
 
 
 @_compiled(inline="always")
@@ -609,6 +613,43 @@ def _on_sphere(centre, point, radius):
 
 
 @_compiled()
+def _chain_fit(root, mid, end, a, b):
+    """The middle point ``m`` at ``a`` from ``root`` minimising ``|m - mid|^2 +
+    (|end - m| - b)^2`` (the end point then at ``b`` from ``m``, nearest ``end``): Newton's
+    method on the sphere, in two tangent coordinates, from the measured middle point on the
+    sphere (a fixed-point step where the Hessian is not positive definite)."""
+    m = _on_sphere(root, mid, a)
+    for _ in range(LIMB_FIT_STEPS):
+        n = _mul(_sub(m, root), 1.0 / a)
+        dv = _sub(end, m)
+        r = _norm(dv)
+        if not r > 0.0:
+            break
+        u = _mul(dv, 1.0 / r)
+        g = _sub(_mul(_sub(m, mid), 2.0), _mul(u, 2.0 * (r - b)))
+        k = (r - b) / r
+        helper = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
+        t1 = _cross(n, helper)
+        t1 = _mul(t1, 1.0 / _norm(t1))
+        t2 = _cross(n, t1)
+        # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term.
+        curvature = _dot(g, n) / a
+        u1, u2 = _dot(u, t1), _dot(u, t2)
+        h11 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u1 * u1 - curvature
+        h22 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u2 * u2 - curvature
+        h12 = 2.0 * (1.0 - k) * u1 * u2
+        g1, g2 = _dot(g, t1), _dot(g, t2)
+        det = h11 * h22 - h12 * h12
+        if det > 0.0 and h11 > 0.0:
+            x1 = -(h22 * g1 - h12 * g2) / det
+            x2 = -(h11 * g2 - h12 * g1) / det
+            m = _on_sphere(root, _add(m, _add(_mul(t1, x1), _mul(t2, x2))), a)
+        else:
+            m = _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a)
+    return m
+
+
+@_compiled()
 def _limb_points(p, q, t, variant, params, state, out):
     """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
     each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
@@ -617,13 +658,13 @@ def _limb_points(p, q, t, variant, params, state, out):
     A bone is rigid, so a measured bone length that differs from its running mean is error:
     the middle and end points are moved to the nearest points (least squares over both) at
     which the bones have their running lengths, the root fixed (the torso template's point with
-    ``P_LIMB_ANCHOR``). The fit's fixed point is where the middle point is the mean of its
-    measurement and of the end point's measurement less the forearm (or tibia), projected on
-    the sphere about the root: alternating the two projections reaches it. A middle or end
-    point whose bone is more than ``P_LIMB_OUTLIER`` off its running length is a leaping error:
-    it is left out (NaN, the angles it decides keep their values) and its bone's mean is not
-    updated. The running lengths average over ``P_LIMB_TAU`` (an arithmetic mean at first), so
-    an ideal skeleton, whose bones never change, is left exactly where it is. Returns ``out``
+    ``P_LIMB_ANCHOR``; :func:`_chain_fit`). A middle or end point whose bone changed by more
+    than ``P_LIMB_OUTLIER`` since the last plausible frame is a leaping error (a bone keeps its
+    length, and Kinect's slow, pose-dependent errors change it gradually): it is left out (NaN,
+    the angles it decides keep their values) and its bone's mean is not updated; lengths
+    unconfirmed for :data:`LIMB_RESTART_S` start again from the frame. The running lengths
+    average over ``P_LIMB_TAU`` (an arithmetic mean at first), so an ideal skeleton, whose
+    bones never change, is left exactly where it is. Returns ``out``
     or ``p`` (no limb fit).
     """
     if params[P_LIMB] == 0.0 or variant != SEGMENTED:
@@ -634,7 +675,7 @@ def _limb_points(p, q, t, variant, params, state, out):
     anchored = params[P_LIMB_ANCHOR] != 0.0
     for c in range(4):
         root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
-        st = state[S_LIMB + 4 * c:S_LIMB + 4 * c + 4]
+        st = state[S_LIMB + LIMB_STATE * c:S_LIMB + LIMB_STATE * (c + 1)]
         root = _v(q, root_j) if anchored and _finite3(_v(q, root_j)) else _v(p, root_j)
         mid, end = _v(p, mid_j), _v(p, end_j)
         if anchored:
@@ -643,10 +684,15 @@ def _limb_points(p, q, t, variant, params, state, out):
         have_end = _finite3(end) and _finite3(mid)
         len1 = _norm(_sub(mid, root)) if have_mid else NAN
         len2 = _norm(_sub(end, mid)) if have_end else NAN
-        seen = st[0] > 0.0
-        mid_ok = have_mid and (not seen or abs(len1 - st[2]) <= outlier)
+        # Lengths not confirmed for a while (a new demonstrator, a long gap) are measured anew.
+        seen = st[0] > 0.0 and t - st[1] <= LIMB_RESTART_S
+        # A leap: the bone's length off both its running mean and its last plausible value
+        # (a length that drifts away stays near its last value and is the demonstrator's).
+        mid_ok = have_mid and (not seen or abs(len1 - st[4]) <= outlier
+                               or abs(len1 - st[2]) <= outlier)
         # A leaping middle point also stretches the second bone: judge the end only with it.
-        end_ok = have_end and mid_ok and (not seen or abs(len2 - st[3]) <= outlier)
+        end_ok = have_end and mid_ok and (not seen or abs(len2 - st[5]) <= outlier
+                                          or abs(len2 - st[3]) <= outlier)
         if have_mid and not mid_ok:
             out[mid_j, 0] = out[mid_j, 1] = out[mid_j, 2] = NAN
         if have_end and not end_ok and mid_ok:
@@ -654,6 +700,7 @@ def _limb_points(p, q, t, variant, params, state, out):
         if not (mid_ok and end_ok):
             continue
         # Both bones measured and plausible: the running lengths, then the fit.
+        st[4], st[5] = len1, len2
         if not seen:
             st[0], st[1], st[2], st[3] = 1.0, t, len1, len2
         else:
@@ -663,19 +710,8 @@ def _limb_points(p, q, t, variant, params, state, out):
             beta = max(dt / (tau + dt), 1.0 / st[0])
             st[2] += beta * (len1 - st[2])
             st[3] += beta * (len2 - st[3])
-        a, b = st[2], st[3]
-        m, e = mid, end
-        for _ in range(LIMB_FIT_STEPS):
-            m = _on_sphere(root, m, a)
-            e = _on_sphere(m, end, b)
-            d = _sub(e, m)
-            d_len = _norm(d)
-            if not d_len > 0.0:
-                break
-            target = _mul(_add(mid, _sub(end, _mul(d, b / d_len))), 0.5)
-            m = target
-        m = _on_sphere(root, m, a)
-        e = _on_sphere(m, end, b)
+        m = _chain_fit(root, mid, end, st[2], st[3])
+        e = _on_sphere(m, end, st[3])
         out[mid_j, 0], out[mid_j, 1], out[mid_j, 2] = m
         out[end_j, 0], out[end_j, 1], out[end_j, 2] = e
     return out
@@ -903,7 +939,7 @@ def galvvj_batch(points, times, variant, params, state, angles, weights, frames_
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the step, outside any timed region."""
-    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.05, 1.0])
+    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.1, 1.0])
     points = np.zeros((2, 25, 3))
     points[:, :, 1] = np.arange(25)[None] * 0.01
     for variant in (SEGMENTED, SINGLE, WORLD):
