@@ -17,7 +17,6 @@ from imitate_eval.robot import load_robot
 from imitate_eval.session import make_session
 from imitate_eval.skeleton import JOINT_INDEX
 from imitate_eval.synth import pose_points, synthesize
-
 from test_mapping import MARGIN, nao_limits, random_rigid, random_rotation, random_shape
 
 NONE = Config(mapping=MappingConfig(temporal_filter="none"))
