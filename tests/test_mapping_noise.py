@@ -112,15 +112,21 @@ def test_the_limb_fit_is_the_least_squares_chain_at_the_bone_lengths():
         assert np.linalg.norm(e - shoulder) == pytest.approx(a_now, abs=1e-12)
         assert np.linalg.norm(w - e) == pytest.approx(b_now, abs=1e-12)
         # The same problem by a general constrained solver.
-        x0 = np.concatenate([measured_e, measured_w])
-        solved = minimize(
-            lambda x: np.sum((x[:3] - measured_e) ** 2) + np.sum((x[3:] - measured_w) ** 2), x0,
-            method="SLSQP", options={"ftol": 1e-15, "maxiter": 500},
-            constraints=[{"type": "eq", "fun": lambda x: np.linalg.norm(x[:3] - shoulder) - a_now},
-                         {"type": "eq", "fun": lambda x: np.linalg.norm(x[3:] - x[:3]) - b_now}])
+        solved = _least_squares_chain(shoulder, measured_e, measured_w, a_now, b_now)
         np.testing.assert_allclose(np.concatenate([e, w]), solved.x, atol=1e-7)
         ours = np.sum((e - measured_e) ** 2) + np.sum((w - measured_w) ** 2)
         assert ours <= solved.fun + 1e-15
+
+
+def _least_squares_chain(root, mid, end, a, b):
+    """``min |m - mid|^2 + |e - end|^2`` with ``|m - root| = a``, ``|e - m| = b`` (SLSQP)."""
+    def cost(x):
+        return np.sum((x[:3] - mid) ** 2) + np.sum((x[3:] - end) ** 2)
+
+    constraints = [{"type": "eq", "fun": lambda x: np.linalg.norm(x[:3] - root) - a},
+                   {"type": "eq", "fun": lambda x: np.linalg.norm(x[3:] - x[:3]) - b}]
+    return minimize(cost, np.concatenate([mid, end]), method="SLSQP", constraints=constraints,
+                    options={"ftol": 1e-15, "maxiter": 500})
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
