@@ -180,9 +180,12 @@ def test_shipped_session_matches_its_golden_outputs(stem, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["com_outside_support_steps"] == 0
     assert summary["balancer_steps"] > 0 and summary["min_com_margin_m"] > 0
-    # no mode episode is shorter than the three-loop minimum (the last may be cut by the end)
+    # no requested mode's episode is shorter than the three-loop minimum (the last may be cut by
+    # the end); a "switch" lasts as long as its motion does (a swing foot already level and low
+    # lands in a frame or two)
     mode = pd.read_parquet(run_dir / "frames.parquet", columns=["mode"])["mode"].to_numpy()
     changes = np.flatnonzero(mode[1:] != mode[:-1]) + 1
     lengths = np.diff(np.concatenate([[0], changes]))
-    starts = np.concatenate([[0], changes[:-1]]).astype(int)
-    assert (lengths >= 3).all(), list(zip(mode[starts], lengths, strict=True))
+    starts = np.concatenate([[0], changes])[:-1].astype(int)
+    requested = mode[starts] != "switch"
+    assert (lengths[requested] >= 3).all(), list(zip(mode[starts], lengths, strict=True))

@@ -321,7 +321,17 @@ def _fit(p, body, T, use, R):
             m6 += s * bn[2] * tn[0]
             m7 += s * bn[2] * tn[1]
             m8 += s * bn[2] * tn[2]
-    if not _polar_rotation((m0, m1, m2, m3, m4, m5, m6, m7, m8), R):
+    # Warm start: the polar factor of R0^T M is R0^T times that of M, and with R0 the last
+    # frame's rotation R0^T M is nearly symmetric positive definite, where Newton's iteration
+    # needs two or three steps instead of six or more.
+    r0 = (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8])
+    near = _mat3((r0[0], r0[3], r0[6], r0[1], r0[4], r0[7], r0[2], r0[5], r0[8]),
+                 (m0, m1, m2, m3, m4, m5, m6, m7, m8))
+    if _polar_rotation(near, R):
+        turned = _mat3(r0, (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8]))
+        for i in range(9):
+            R[i] = turned[i]
+    else:
         _kabsch_svd(p, body, T, use, cP, cT, R)
     worst, worst_r, ss = -1, 0.0, 0.0
     for a in range(k):
@@ -596,6 +606,9 @@ LIMB_CHAINS = np.array([[SHOULDER[0], ELBOW[0], WRIST[0]], [SHOULDER[1], ELBOW[1
 #: Newton steps of the limb fit: quadratic from the start (the measured middle point on its
 #: sphere), the fixed point is reached to rounding in three or four.
 LIMB_FIT_STEPS = 4
+#: A Newton step shorter than this (m^2, squared: 10 nm) ends the fit; with quadratic
+#: convergence the next one would be below 1e-14 m.
+LIMB_FIT_STEP_M2 = 1e-16
 #: Bone lengths not confirmed by a plausible frame for this long (s) are measured anew: a leap
 #: lasts a frame or two, a length that stays off is the demonstrator's.
 LIMB_RESTART_S = 0.5
@@ -644,6 +657,8 @@ def _chain_fit(root, mid, end, a, b):
             x1 = -(h22 * g1 - h12 * g2) / det
             x2 = -(h11 * g2 - h12 * g1) / det
             m = _on_sphere(root, _add(m, _add(_mul(t1, x1), _mul(t2, x2))), a)
+            if x1 * x1 + x2 * x2 < LIMB_FIT_STEP_M2:   # converged: the next step is rounding
+                break
         else:
             m = _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a)
     return m
@@ -1009,9 +1024,9 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
             else:
                 held_out[_HEAD_YAW + k] = True
             angles[_HEAD_YAW + k] = tstate[T_FACE + k]
-    # Which links turned fast since they were last seen.
     n_links = len(link_a)
-    fast = np.zeros(n_links, dtype=np.bool_)
+    # Which links turned fast, as bits (a frame allocates nothing); more than 64 links: none.
+    fast = 0
     for li in range(n_links):
         v = _sub(_v(p, link_b[li]), _v(p, link_a[li]))
         length = _norm(v)
@@ -1021,7 +1036,8 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         base = T_LINKS + 4 * li
         if tstate[base + 3] != 0.0:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            fast[li] = math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad
+            if li < 64 and math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad:
+                fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
     for c in range(len(canon)):
@@ -1029,7 +1045,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         allow = first or kind[c] == KIND_HAND
         if not allow and not (kind[c] == KIND_HEAD and use_face):
             for li in joint_links[j]:
-                if li >= 0 and fast[li]:
+                if li >= 0 and li < 64 and (fast >> li) & 1:
                     allow = True
         h, target, limited = next_target(sign[c] * angles[j] + offset[c], previous_targets[c],
                                          lower[c], upper[c], periodic[c], allow, max_jump)
