@@ -20,6 +20,7 @@ from imitate_eval.synth import pose_points, synthesize
 from test_mapping import MARGIN, nao_limits, random_rigid, random_rotation, random_shape
 
 NONE = Config(mapping=MappingConfig(temporal_filter="none"))
+NO_AXIS = (np.nan, np.nan, np.nan)   # no lower-torso axis: the arms do not use it
 ARM = ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll")
 LEG = ("HipRoll", "HipPitch", "KneePitch")
 
@@ -102,7 +103,7 @@ def test_the_limb_fit_is_the_least_squares_chain_at_the_bone_lengths():
         p = _frame(shoulder, measured_e, measured_w)
         out = np.empty_like(p)
         fitted = kernels._limb_points(p, p, 1.0 / 30, kernels.SEGMENTED, params,
-                                      _chain_state((a, b)), out)
+                                      _chain_state((a, b)), out, NO_AXIS, NO_AXIS)
         e, w = fitted[JOINT_INDEX["ElbowLeft"]], fitted[JOINT_INDEX["WristLeft"]]
         # The running lengths took this frame's share: an exponential memory of limb_tau_s.
         dt = 1.0 / 30
@@ -143,7 +144,7 @@ def test_the_limb_fit_leaves_an_ideal_chain_where_it_is():
         wrist = elbow + 0.24 * _unit(rng.normal(size=3))
         p = _frame(shoulder, elbow, wrist)
         fitted = kernels._limb_points(p, p, k / 30, kernels.SEGMENTED, params, state,
-                                      np.empty_like(p))
+                                      np.empty_like(p), NO_AXIS, NO_AXIS)
         np.testing.assert_allclose(fitted[JOINT_INDEX["ElbowLeft"]], elbow, atol=1e-14)
         np.testing.assert_allclose(fitted[JOINT_INDEX["WristLeft"]], wrist, atol=1e-14)
 

@@ -339,7 +339,7 @@ def compare_cli(
         metavar="SESSIONS", help="Session files, one per demonstrator.")],
     variants: Annotated[str, typer.Option(
         "--variants", metavar="LIST", help="Comma-separated: galvvj, single-torso, world-frame, "
-                                           "ik.")] = "galvvj,single-torso,world-frame,ik",
+                                           "ik, peer.")] = "galvvj,single-torso,world-frame,ik",
     out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Output directory.")]
         = Path("reports/comparison"),
     robot: RobotOption = "nao",

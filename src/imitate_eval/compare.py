@@ -81,6 +81,54 @@ def joint_errors(frames: pd.DataFrame) -> tuple[float, float]:
     return pipeline.angle_differences(frames, "robot_", "human_")
 
 
+#: Prefix of the per-joint truth-error columns of ``comparison.csv`` (``<prefix><joint>``: mean
+#: ``|target - true|`` over the evaluated frames, rad) and the column of their frame count.
+JOINT_TRUTH_PREFIX = "truth_mean_abs_error_rad_"
+JOINT_TRUTH_FRAMES = "truth_frames"
+
+
+def truth_errors_by_joint(frames: pd.DataFrame) -> dict[str, float]:
+    """Per joint with ground truth, the mean ``|target_J - true_J|`` (rad, the shorter way
+    round) over the evaluated frames, as ``comparison.csv`` columns, and their frame count."""
+    rows = pipeline.evaluated_mask(frames)
+    out: dict[str, float] = {}
+    count = 0
+    for name in frames:
+        if name.startswith("true_") and f"target_{name[5:]}" in frames:
+            joint = name[5:]
+            error = pipeline.angle_error(pipeline.column(frames, f"target_{joint}")[rows],
+                                         pipeline.column(frames, name)[rows])
+            error = error[np.isfinite(error)]
+            out[JOINT_TRUTH_PREFIX + joint] = float(error.mean()) if error.size else math.nan
+            count = max(count, int(error.size))
+    if out:
+        out[JOINT_TRUTH_FRAMES] = count
+    return out
+
+
+def joint_truth_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Per joint (rows) and variant (columns), the truth error pooled over the successful
+    sessions: every evaluated frame of every session weighs the same (a mean over sessions
+    weighted by their frame counts). Empty where no session has ground truth."""
+    columns = [c for c in table.columns if c.startswith(JOINT_TRUTH_PREFIX)]
+    ok = table[table["status"] == "ok"]
+    if not columns or JOINT_TRUTH_FRAMES not in table:
+        return pd.DataFrame()
+    pooled = {}
+    for variant in dict.fromkeys(table["variant"]):
+        rows = ok[ok["variant"] == variant]
+        weights = rows[JOINT_TRUTH_FRAMES].to_numpy(dtype=float)
+        values = {}
+        for column in columns:
+            errors = rows[column].to_numpy(dtype=float)
+            keep = np.isfinite(errors) & np.isfinite(weights) & (weights > 0)
+            values[column[len(JOINT_TRUTH_PREFIX):]] = (
+                float(np.sum(errors[keep] * weights[keep]) / np.sum(weights[keep]))
+                if keep.any() else math.nan)
+        pooled[variant] = values
+    return pd.DataFrame(pooled)
+
+
 def _blank_row(session: str, variant: str, status: str) -> dict[str, Any]:
     row: dict[str, Any] = {c: math.nan for c in COLUMNS}
     row.update(session=session, variant=variant, status=status)
@@ -133,6 +181,7 @@ def compare_one_session(session_path: str | Path, variants: Sequence[str], robot
             value = result.summary.get(key)
             row[key] = math.nan if value is None else value
         row["mean_joint_error_rad"], row["max_joint_error_rad"] = joint_errors(result.frames)
+        row.update(truth_errors_by_joint(result.frames))
         if animation_dir is not None:
             from .animation import write_result_animation
 
@@ -277,8 +326,9 @@ def compare_sessions(
                 _stop_workers(pool)
                 raise
 
-    table = pd.DataFrame([row for i in range(len(paths)) for row in rows_by_index[i]],
-                         columns=list(COLUMNS))
+    rows = [row for i in range(len(paths)) for row in rows_by_index[i]]
+    extra = list(dict.fromkeys(key for row in rows for key in row if key not in COLUMNS))
+    table = pd.DataFrame(rows, columns=list(COLUMNS) + extra)
     files = write_comparison(table, Path(out_dir), robot=robot, animations=animate)
     return ComparisonResult(table=table, out_dir=Path(out_dir), files=files)
 
@@ -371,6 +421,8 @@ def comparison_markdown(table: pd.DataFrame, *, robot: str, animations: bool = F
         body.append(cells)
     lines += _markdown_table(header, body)
 
+    lines += _joint_truth_markdown(table)
+
     failed = table[table["status"] != "ok"]
     if len(failed):
         lines += ["", "## Failures", ""]
@@ -390,6 +442,35 @@ def comparison_markdown(table: pd.DataFrame, *, robot: str, animations: bool = F
                   f"({ANIMATION_DIR}/{animation_name(r['session'], r['variant'])})"
                   for r in ok.to_dict("records")] + [""]
     return "\n".join(lines)
+
+
+def _joint_truth_markdown(table: pd.DataFrame) -> list[str]:
+    """The per-joint truth-error section of ``comparison.md`` (none without ground truth)."""
+    pooled = joint_truth_table(table)
+    if pooled.empty:
+        return []
+    variants = list(pooled.columns)
+    lines = ["", "## Error against ground truth per joint", "",
+             "Mean |target - true| (rad) over every evaluated frame of every successful session "
+             "(sessions weighted by their frames); the smallest of each row in bold.", ""]
+    body = []
+    best_count = dict.fromkeys(variants, 0)
+    for joint, values in pooled.iterrows():
+        finite = values[np.isfinite(values.to_numpy(dtype=float))]
+        best = finite.min() if len(finite) else math.nan
+        cells = [str(joint)]
+        for variant in variants:
+            value = values[variant]
+            text = "–" if not math.isfinite(value) else f"{value:.4f}"
+            if math.isfinite(value) and f"{value:.4f}" == f"{best:.4f}":
+                text = f"**{text}**"
+                best_count[variant] += 1
+            cells.append(text)
+        body.append(cells)
+    lines += _markdown_table(["joint"] + [f"`{v}`" for v in variants], body)
+    lines += ["", "Joints where each variant has the smallest error (ties to 4 decimals count "
+              "for each): " + ", ".join(f"`{v}` {n}" for v, n in best_count.items()) + "."]
+    return lines
 
 
 def _grouped(ax, table: pd.DataFrame, column: str, *, markers: bool = False,

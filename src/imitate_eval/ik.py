@@ -316,6 +316,33 @@ def _keypoints_deciding(canonical_joint: str) -> list[int]:
     return [IK_KEYPOINTS.index(f"{side}{kp}") for kp in _LIMB_KEYPOINTS[limb]]
 
 
+def targets_with(reference: MappingResult, robot: Robot, angles: dict[str, np.ndarray],
+                 held: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """GA-LVVJ's targets (``reference``) with the 14 GA-LVVJ joints replaced by ``angles``
+    (canonical NAO names, NAO's convention), the ankles by GA-LVVJ's rule on them (the feet
+    parallel to the lower torso: AnklePitch = -(HipPitch + KneePitch), AnkleRoll = -HipRoll),
+    clamped to the robot's limits; and the degenerate flags, ``held`` added to the replaced
+    joints'. Used by the variants that decide those joints their own way (``ik``, ``peer``)."""
+    column = {name: j for j, name in enumerate(reference.joint_names)}
+    target = reference.target_rad.copy()
+    degenerate = reference.degenerate.copy()
+    for c, values in angles.items():
+        joint, sign, offset = robot.canonical[c]
+        target[:, column[joint]] = sign * values + offset
+        degenerate[:, column[joint]] |= held[c]
+    for side in "LR":
+        ankles = {f"{side}AnklePitch": -(angles[f"{side}HipPitch"] + angles[f"{side}KneePitch"]),
+                  f"{side}AnkleRoll": -angles[f"{side}HipRoll"]}
+        for c, value in ankles.items():
+            if c in robot.canonical and robot.canonical[c][0] in column:
+                joint, sign, offset = robot.canonical[c]
+                target[:, column[joint]] = sign * value + offset
+    robot_columns = [robot.joint_index[name] for name in reference.joint_names]
+    target = np.clip(target, np.asarray(robot.lower_rad)[robot_columns],
+                     np.asarray(robot.upper_rad)[robot_columns])
+    return target, degenerate
+
+
 def map_session_ik(session: Session, robot: Robot, config: Config | None = None, *,
                    settings: IKSettings | None = None) -> MappingResult:
     """Map a session with the IK baseline; the same result type as GA-LVVJ's mapping.
@@ -342,29 +369,14 @@ def map_session_ik(session: Session, robot: Robot, config: Config | None = None,
     except ImitateEvalError as exc:
         raise ImitateEvalError(exc.message, path=session.source) from None
 
-    column = {name: j for j, name in enumerate(reference.joint_names)}
-    target = reference.target_rad.copy()
-    degenerate = reference.degenerate.copy()
     canonical_of = {robot_joint: c for c, (robot_joint, _, _) in robot.canonical.items()}
-    canonical_ik = {}
+    canonical_ik, held_ik = {}, {}
     for k, joint in enumerate(solution.joint_names):
         c = canonical_of[joint]
         _, sign, offset = robot.canonical[c]
         canonical_ik[c] = (solution.angles_rad[:, k] - offset) / sign
-        target[:, column[joint]] = solution.angles_rad[:, k]
-        degenerate[:, column[joint]] |= held[:, _keypoints_deciding(c)].any(axis=1)
-    # The feet stay parallel to the torso frame, GA-LVVJ's rule (mapping.galvvj_angles).
-    for side in "LR":
-        ankles = {f"{side}AnklePitch": -(canonical_ik[f"{side}HipPitch"]
-                                         + canonical_ik[f"{side}KneePitch"]),
-                  f"{side}AnkleRoll": -canonical_ik[f"{side}HipRoll"]}
-        for c, value in ankles.items():
-            if c in robot.canonical and robot.canonical[c][0] in column:
-                joint, sign, offset = robot.canonical[c]
-                target[:, column[joint]] = sign * value + offset
-    robot_columns = [robot.joint_index[name] for name in reference.joint_names]
-    target = np.clip(target, np.asarray(robot.lower_rad)[robot_columns],
-                     np.asarray(robot.upper_rad)[robot_columns])
+        held_ik[c] = held[:, _keypoints_deciding(c)].any(axis=1)
+    target, degenerate = targets_with(reference, robot, canonical_ik, held_ik)
     elapsed = time.perf_counter() - started
     n = session.n_frames
     return MappingResult(

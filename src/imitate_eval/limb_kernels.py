@@ -52,7 +52,6 @@ from .mapping_kernels import (
     _dot,
     _finite3,
     _norm,
-    _segment_frames,
     _sub,
     _v,
     _write_frame,
@@ -469,14 +468,13 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out, 
         angles, weights: ``(N_ROLES,)`` out (roles the robot lacks or holds: 0 with weight 1).
         frames_out: ``(9, 3, 3)`` out, the frames of ``mapping._FRAME_KEYS``.
         scratch: ``(50, 3)`` floats the step may overwrite (``mapping_kernels.step_points``:
-            the torso template's and the limb fit's points).
+            the torso template's and the limb fit's points, and the torso frames).
     """
     for i in range(N_ROLES):
         angles[i] = 0.0
         weights[i] = 1.0
-    q, pl = mk.step_points(p, t, variant, params, state, scratch)
+    pl, lu, ru, ll, rl, head = mk.step_points(p, t, variant, params, state, scratch)
     ds = params[P_DEGENERATE]
-    lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, 0, lu)
     _write_frame(frames_out, 1, ru)
     _write_frame(frames_out, 2, ll)

@@ -665,7 +665,35 @@ def _chain_fit(root, mid, end, a, b):
 
 
 @_compiled()
-def _limb_points(p, q, t, variant, params, state, out):
+def _leg_plane(hip, knee, ankle, x):
+    """Knee and ankle projected onto the least-squares plane through the hip that contains the
+    lower torso's forward axis ``x``: with HipYawPitch held (GA-LVVJ's legs) thigh and tibia
+    are ``R_x(HipRoll)`` of vectors in the torso's x-z plane, so that plane holds both, and its
+    roll is decided by the ankle's long lever as well as the knee's. Unchanged where ``x`` is
+    undefined or the leg lies along it."""
+    if not _finite3(x):
+        return knee, ankle
+    rk, ra = _sub(knee, hip), _sub(ankle, hip)
+    kp = _sub(rk, _mul(x, _dot(x, rk)))
+    ap = _sub(ra, _mul(x, _dot(x, ra)))
+    # The plane's normal n (perpendicular to x) minimises (n . kp)^2 + (n . ap)^2: the
+    # eigenvector of the smaller eigenvalue of kp kp^T + ap ap^T in the plane normal to x.
+    e1 = ap if _norm(ap) > _norm(kp) else kp
+    length = _norm(e1)
+    if not length > 1e-9:
+        return knee, ankle
+    e1 = _mul(e1, 1.0 / length)
+    e2 = _cross(x, e1)
+    k1, k2, a1, a2 = _dot(kp, e1), _dot(kp, e2), _dot(ap, e1), _dot(ap, e2)
+    sxx, syy, sxy = k1 * k1 + a1 * a1, k2 * k2 + a2 * a2, k1 * k2 + a1 * a2
+    # The in-plane direction (of the larger eigenvalue) at angle phi from e1.
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    n = _add(_mul(e1, -math.sin(phi)), _mul(e2, math.cos(phi)))
+    return _sub(knee, _mul(n, _dot(n, rk))), _sub(ankle, _mul(n, _dot(n, ra)))
+
+
+@_compiled()
+def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
     """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
     each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
     where the limb fit runs (``P_LIMB``, segmented torso).
@@ -725,6 +753,8 @@ def _limb_points(p, q, t, variant, params, state, out):
             beta = max(dt / (tau + dt), 1.0 / st[0])
             st[2] += beta * (len1 - st[2])
             st[3] += beta * (len2 - st[3])
+        if c >= 2:
+            mid, end = _leg_plane(root, mid, end, x_left if c == 2 else x_right)
         m = _chain_fit(root, mid, end, st[2], st[3])
         e = _on_sphere(m, end, st[3])
         out[mid_j, 0], out[mid_j, 1], out[mid_j, 2] = m
@@ -734,11 +764,14 @@ def _limb_points(p, q, t, variant, params, state, out):
 
 @_compiled()
 def step_points(p, t, variant, params, state, scratch):
-    """The points of one frame's step: ``(q, pl)``, the points the torso frames are built from
-    (:func:`_torso_points`) and those the limb vectors are read from (:func:`_limb_points`);
-    ``scratch (50, 3)`` holds them where they are not ``p`` itself."""
+    """The points and torso frames of one frame's step: ``(pl, lu, ru, ll, rl, head)``, the
+    points the limb vectors are read from (:func:`_limb_points`) and the five torso frames
+    (:func:`_segment_frames`) built from the torso template's points (:func:`_torso_points`);
+    ``scratch (50, 3)`` holds the points where they are not ``p`` itself."""
     q = _torso_points(p, t, params, state, variant, scratch[:N_POINTS])
-    return q, _limb_points(p, q, t, variant, params, state, scratch[N_POINTS:])
+    lu, ru, ll, rl, head = _segment_frames(q, variant, params[P_DEGENERATE], state)
+    pl = _limb_points(p, q, t, variant, params, state, scratch[N_POINTS:], ll[0], rl[0])
+    return pl, lu, ru, ll, rl, head
 
 
 @_compiled()
@@ -919,9 +952,8 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scrat
     for i in range(N_CANONICAL):
         angles[i] = 0.0
         weights[i] = 1.0
-    q, p = step_points(p, t, variant, params, state, scratch)
+    p, lu, ru, ll, rl, head = step_points(p, t, variant, params, state, scratch)
     ds = params[P_DEGENERATE]
-    lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, _LEFT_UPPER, lu)
     _write_frame(frames_out, _RIGHT_UPPER, ru)
     _write_frame(frames_out, _LEFT_LOWER, ll)

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 FrameColumns = pd.DataFrame | Mapping[str, np.ndarray]
 
 #: Mapping variants by name (the compare command's ``--variants``).
-VARIANTS = ("galvvj", "single-torso", "world-frame", "ik")
+VARIANTS = ("galvvj", "single-torso", "world-frame", "ik", "peer")
 _TORSO_OF_VARIANT = {"galvvj": "segmented", "single-torso": "single", "world-frame": "world"}
 
 #: summary.json keys that are wall-clock timings (golden comparisons ignore them).
@@ -51,6 +51,10 @@ def map_targets(session: Session, robot: Robot, config: Config,
         from .ik import map_session_ik
 
         return map_session_ik(session, robot, config)
+    if variant == "peer":
+        from .peer import map_session_peer
+
+        return map_session_peer(session, robot, config)
     if variant not in _TORSO_OF_VARIANT:
         raise ImitateEvalError(f"unknown mapping variant {variant!r} "
                                f"(known: {', '.join(VARIANTS)})")
