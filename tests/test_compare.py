@@ -35,6 +35,7 @@ from imitate_eval import pipeline
 from imitate_eval.cli import app
 from imitate_eval.compare import (
     COLUMNS,
+    JOINT_TRUTH_PREFIX,
     across_demonstrators,
     compare_sessions,
     joint_errors,
@@ -335,3 +336,49 @@ def test_compare_can_animate_every_row(session_files, tmp_path):
     assert not (tmp_path / "plain" / ANIMATION_DIR).exists()
     assert "## Animations" not in (tmp_path / "plain" / "comparison.md").read_text()
     assert plain.table["status"].tolist() == ["ok"]
+
+
+def test_the_peer_recovers_a_flat_torso_and_misreads_a_twisted_one():
+    # Independent source: the angles the ideal skeleton was posed with. A torso whose shoulders
+    # sit in the spine's plane, level, untwisted: the peer's one frame is GA-LVVJ's four.
+    from dataclasses import replace
+
+    from imitate_eval.peer import peer_angles
+    from imitate_eval.synth import BODY_SHAPES, pose_points
+
+    rng = np.random.default_rng(4)
+    n = 400
+    ranges = {"LShoulderPitch": (-1.5, 1.5), "LShoulderRoll": (0.1, 1.2),
+              "LElbowYaw": (-1.5, 1.5), "LElbowRoll": (-1.4, -0.2),
+              "RShoulderPitch": (-1.5, 1.5), "RShoulderRoll": (-1.2, -0.1),
+              "RElbowYaw": (-1.5, 1.5), "RElbowRoll": (0.2, 1.4),
+              "LHipRoll": (-0.3, 0.5), "LHipPitch": (-1.2, 0.3), "LKneePitch": (0.1, 2.0),
+              "RHipRoll": (-0.5, 0.3), "RHipPitch": (-1.2, 0.3), "RKneePitch": (0.1, 2.0)}
+    truth = {joint: rng.uniform(low, high, n) for joint, (low, high) in ranges.items()}
+    flat = replace(BODY_SHAPES["average"], shoulder_forward_m=0.0, shoulder_tilt_m=0.0,
+                   hip_forward_m=0.0)
+    angles, held = peer_angles(pose_points(truth, flat))
+    for joint, values in truth.items():
+        np.testing.assert_allclose(angles[joint], values, atol=1e-9, err_msg=joint)
+        assert not held[joint].any()
+    # The upper torso turned by 0.3 rad on the lower one: the legs are read in the upper frame.
+    twisted = pose_points(truth, flat, torso_twist_rad=(0.3, 0.0, 0.0))
+    angles, _ = peer_angles(twisted)
+    assert np.abs(angles["LHipRoll"] - truth["LHipRoll"]).max() > 0.05
+
+
+def test_compare_reports_the_truth_error_of_every_joint(session_files, tmp_path):
+    # The per-joint columns pool to the session's overall truth error (the mean over joints of
+    # per-joint means is the mean over all joint-frames when every joint has every frame).
+    result = compare_sessions(session_files[:1], ["galvvj", "peer"], tmp_path / "joints", jobs=1)
+    table = result.table.set_index("variant")
+    columns = [c for c in table.columns if c.startswith(JOINT_TRUTH_PREFIX)]
+    assert {"truth_mean_abs_error_rad_LElbowRoll", "truth_mean_abs_error_rad_RKneePitch"} <= set(
+        columns)
+    for variant in ("galvvj", "peer"):
+        per_joint = table.loc[variant, columns].to_numpy(dtype=float)
+        assert np.mean(per_joint) == pytest.approx(table.loc[variant, "truth_mean_abs_error_rad"],
+                                                   rel=1e-9)
+    markdown = (tmp_path / "joints" / "comparison.md").read_text(encoding="utf-8")
+    assert "## Error against ground truth per joint" in markdown
+    assert "| LElbowRoll |" in markdown
