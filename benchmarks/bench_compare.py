@@ -3,10 +3,11 @@
 The paper (Section 7.1.1) reports 0.033 ms per frame for GA-LVVJ and 1.04 ms for a numerical IK
 solver (its ref. 21), a ratio of about 31. Both mappings here run on the same synthetic
 demonstrator with Kinect-like noise; each is timed ``repeats`` times and the fastest run is kept
-(the least disturbed by other processes). GA-LVVJ's time is the whole vectorised mapping of the
-session divided by its frames, and also its geometric core called one frame at a time, as a
-real-time loop would (numpy's per-call overhead then dominates); the IK's is its target
-construction and solve loop (see ``imitate_eval.ik.map_session_ik``).
+(the least disturbed by other processes). GA-LVVJ's time is ``map_session`` (the batch: one
+compiled pass over the session) divided by its frames, and ``FrameMapper.map_frame`` called one
+frame at a time, as a real-time loop would; the IK's is its target construction and solve loop
+(see ``imitate_eval.ik.map_session_ik``), sequential either way (each frame warm-starts the
+next).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 def run(repeats: int = 3) -> dict:
     from imitate_eval.ik import IKSettings, build_ik_model, ik_targets, map_session_ik, solve_ik
-    from imitate_eval.mapping import galvvj_angles, map_session
+    from imitate_eval.mapping import FrameMapper, map_session
     from imitate_eval.robot import load_robot
     from imitate_eval.synth import synthesize
 
@@ -40,12 +41,19 @@ def run(repeats: int = 3) -> dict:
     targets_m, _ = ik_targets(points_m, ik_model)
     solution = solve_ik(targets_m, ik_model, settings)
     error_mm = 1e3 * solution.position_error_m
-    # A real-time system maps one frame as it arrives: the same GA-LVVJ code on 1-frame inputs.
+    # A real-time system maps one frame as it arrives: the per-frame mapper, as a live loop
+    # calls it (each frame's points and tracking states, the targets into one array).
+    mapper = FrameMapper(robot)
+    out = np.empty(len(mapper.joint_names))
+    points = np.ascontiguousarray(session.points_m)
+    states = np.ascontiguousarray(session.joint_state)
+    times = [float(t) for t in session.time_s]
     one_at_a_time_us = []
     for _ in range(repeats):
+        mapper.reset()
         started = time.perf_counter()
         for i in range(n):
-            galvvj_angles(points_m[i:i + 1])
+            mapper.map_frame(points[i], times[i], joint_state=states[i], out=out)
         one_at_a_time_us.append(1e6 * (time.perf_counter() - started) / n)
     galvvj, ik, single = min(galvvj_us), min(ik_us), min(one_at_a_time_us)
     return {

@@ -1,4 +1,10 @@
-"""GA-LVVJ mapping speed: the vectorised core against a per-frame Python loop of the same maths.
+"""GA-LVVJ mapping speed: one frame at a time (``FrameMapper``), the batch, and Python loops.
+
+``frame_mapper_figures()`` maps a shipped noisy session frame by frame through
+:class:`imitate_eval.mapping.FrameMapper` as a live loop would (each frame's points, tracking
+states, hand states and face angles; the targets into one array), with the default filters and
+with ``temporal_filter = "none"``, and the same session through ``map_session``: microseconds
+per frame (fastest of ``FRAME_PASSES`` passes) and the largest difference between the two.
 
 ``run()`` poses 100,000 random frames inside NAO's limits (synth.pose_points, non-rigid torso,
 random body orientation) and times :func:`imitate_eval.mapping.galvvj_angles` on all of them
@@ -129,7 +135,92 @@ def _best_of(function, repeats: int) -> float:
     return best
 
 
+#: Passes over the session for the per-frame figures; the fastest is kept (the least disturbed
+#: by other processes on a shared machine).
+FRAME_PASSES = 20
+FRAME_SESSION = "wave_average"
+
+
+def _frame_session():
+    """A shipped noisy session (or the same program synthesised where datasets/ is absent)."""
+    from pathlib import Path
+
+    from imitate_eval.ingest import read_session
+    from imitate_eval.synth import synthesize
+
+    folder = Path(__file__).resolve().parents[1] / "datasets" / "synthetic"
+    path = folder / f"{FRAME_SESSION}.parquet"
+    if path.exists():
+        return read_session(path)
+    return synthesize("wave", "average", seed=3).session
+
+
+def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
+    """``FrameMapper.map_frame`` one frame at a time, as a live loop calls it (points, tracking
+    states, hand states and face angles of each frame, the targets written into one array),
+    against ``map_session`` on the same frames: microseconds per frame and the largest
+    difference between the two (they run the same compiled step)."""
+    from imitate_eval.config import Config, MappingConfig
+    from imitate_eval.mapping import FrameMapper, map_session
+    from imitate_eval.robot import load_robot
+
+    robot = load_robot("nao")
+    session = _frame_session()
+    n = session.n_frames
+    points = np.ascontiguousarray(session.points_m)
+    states = np.ascontiguousarray(session.joint_state)
+    hands = np.ascontiguousarray(session.hand_state)
+    face = (None if session.face_angles_rad is None
+            else np.ascontiguousarray(session.face_angles_rad))
+    times = [float(t) for t in session.time_s]
+    figures: dict = {"session": FRAME_SESSION, "frames": int(n), "passes": passes}
+    for label, config in (("default", Config()),
+                          ("none", Config(mapping=MappingConfig(temporal_filter="none")))):
+        batch = map_session(session, robot, config)
+        mapper = FrameMapper(robot, config)
+        out = np.empty(len(mapper.joint_names))
+        mapped = np.empty((n, len(out)))
+
+        def one_pass(mapper=mapper, out=out, mapped=mapped, record=False) -> None:
+            mapper.reset()
+            for k in range(n):
+                mapper.map_frame(points[k], times[k], joint_state=states[k], hand_state=hands[k],
+                                 face_angles_rad=None if face is None else face[k], out=out)
+                if record:
+                    mapped[k] = out
+
+        one_pass(record=True)
+        per_frame_us = 1e6 * _best_of(one_pass, passes) / n
+        batch_us = min(map_session(session, robot, config).mapping_us_per_frame
+                       for _ in range(passes))
+        figures[label] = {
+            "frame_mapper_us_per_frame": round(per_frame_us, 2),
+            "map_session_us_per_frame": round(batch_us, 2),
+            "max_difference_rad": float(np.max(np.abs(mapped - batch.target_rad))),
+        }
+    # The plain per-frame formulas in numpy-free Python on the same frames (no template, no
+    # limb fit, no continuity, no robot side: the cheapest faithful Python of GA-LVVJ's maths).
+    names = list(JOINT_INDEX)
+    frames = [dict(zip(names, frame, strict=True)) for frame in points.tolist()]
+
+    def python_pass() -> None:
+        for p in frames:
+            _angles_one_frame(p)
+
+    figures["python_plain_formulas_us_per_frame"] = round(
+        1e6 * _best_of(python_pass, passes) / n, 2)
+    figures["target_us_per_frame"] = 5.0
+    return figures
+
+
 def run() -> dict:
+    per_frame = frame_mapper_figures()
+    print(f"FrameMapper.map_frame: {per_frame['default']['frame_mapper_us_per_frame']:.2f} "
+          f"us/frame (default filters; {per_frame['none']['frame_mapper_us_per_frame']:.2f} "
+          f"with temporal_filter = none), map_session "
+          f"{per_frame['default']['map_session_us_per_frame']:.2f} us/frame, largest difference "
+          f"{per_frame['default']['max_difference_rad']:.1e} rad; plain formulas in Python "
+          f"{per_frame['python_plain_formulas_us_per_frame']:.1f} us/frame")
     points = _frames(N_FRAMES)
     galvvj_angles(points[:1000])  # imports and small allocations out of the way
     first_s = _best_of(lambda: galvvj_angles(points), 1)  # what one pipeline run sees
@@ -150,7 +241,7 @@ def run() -> dict:
         "speedup_vs_loop": round(loop_us / vector_us, 1),
         "max_disagreement_rad": disagreement,
         "paper_us_per_frame": 33.0,
-        "target_us_per_frame": 1.0,
+        "per_frame": per_frame,
     }
     print(f"galvvj_angles: {vector_us:.3f} us/frame on {N_FRAMES} frames (first call "
           f"{first_us:.3f}); per-frame Python {loop_us:.1f} us/frame; ratio "

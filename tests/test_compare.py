@@ -210,7 +210,10 @@ def test_compare_reports_a_corrupt_session_and_completes_the_others(standin, ses
     result = compare_sessions(session_files, "galvvj,world-frame,ik", out, jobs=1,
                               progress=lambda done, total, name, ok: seen.append((done, ok)))
     table = pd.read_csv(out / "comparison.csv", keep_default_na=False, na_values=[""])
-    assert list(table.columns) == list(COLUMNS)
+    # The contract's columns first, then the per-joint truth errors (docs/compare.md).
+    assert list(table.columns)[:len(COLUMNS)] == list(COLUMNS)
+    extra = list(table.columns)[len(COLUMNS):]
+    assert all(c.startswith(JOINT_TRUTH_PREFIX) or c == "truth_frames" for c in extra), extra
     assert len(table) == 4 * 3
     assert list(table["session"].drop_duplicates()) == ["wave_average", "corrupt", "wave_tall",
                                                         "wave_short_untruthed"]

@@ -106,6 +106,9 @@ def manual_skeleton(limbs: dict[str, np.ndarray] | None = None) -> np.ndarray:
 
 
 def angles_of(points: np.ndarray, **kwargs) -> dict[str, float]:
+    """One frame through the per-frame formulas (the conventions these tests check; the
+    template, limb fit and leg plane are tested in test_mapping_noise.py)."""
+    kwargs.setdefault("rules", PER_FRAME_RULES)
     result = galvvj_angles(points, **kwargs)
     return {name: float(result.angles_rad[0, i]) for i, name in enumerate(result.joint_names)}
 

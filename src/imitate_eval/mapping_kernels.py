@@ -470,11 +470,13 @@ def _exp_rotation(b):
 
 
 @_compiled()
-def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw):
-    """Diagonal of the covariance of a body's bend ``log(R_W^T R_B)`` per unit point variance:
-    diag(Jb^-1 + Jw^-1 - Jb^-1 X Jw^-1 - (Jb^-1 X Jw^-1)^T) with the inertias J of the two
-    fits and X = sum over their shared points of (r_b . r_w) I - r_w r_b^T (the
-    linearised Kabsch fits, docs/mapping.md)."""
+def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw, axes):
+    """Variance of a body's bend ``log(R_W^T R_B)`` per unit point variance along each of the
+    torso's own ``axes`` (rows, template coordinates): the diagonal of B C B^T, C = Jb^-1 +
+    Jw^-1 - Jb^-1 X Jw^-1 - (Jb^-1 X Jw^-1)^T with the inertias J of the two fits and X = sum
+    over their shared points of (r_b . r_w) I - r_w r_b^T (the linearised Kabsch fits,
+    docs/mapping.md). Axes of the body, not of the template's coordinates (the camera's at the
+    first frame), keep the shrinkage independent of where the sensor stands."""
     x0 = x1 = x2 = x3 = x4 = x5 = x6 = x7 = x8 = 0.0
     for a in range(kb):
         wa = in_whole[a]
@@ -492,12 +494,35 @@ def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw):
             x7 -= rw[2] * rb[1]
             x8 += d - rw[2] * rb[2]
     M = _mat3(_mat3(iJb, (x0, x1, x2, x3, x4, x5, x6, x7, x8)), iJw)
-    return (iJb[0] + iJw[0] - 2.0 * M[0], iJb[4] + iJw[4] - 2.0 * M[4],
-            iJb[8] + iJw[8] - 2.0 * M[8])
+    C = (iJb[0] + iJw[0] - 2.0 * M[0], iJb[1] + iJw[1] - M[1] - M[3],
+         iJb[2] + iJw[2] - M[2] - M[6], iJb[3] + iJw[3] - M[3] - M[1],
+         iJb[4] + iJw[4] - 2.0 * M[4], iJb[5] + iJw[5] - M[5] - M[7],
+         iJb[6] + iJw[6] - M[6] - M[2], iJb[7] + iJw[7] - M[7] - M[5],
+         iJb[8] + iJw[8] - 2.0 * M[8])
+    # Per axis of the torso's own frame B (rows): diag(B C B^T).
+    out = [0.0, 0.0, 0.0]
+    for i in range(3):
+        b = axes[i]
+        cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
+              C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
+        out[i] = _dot(b, cb)
+    return (out[0], out[1], out[2])
+
+
+@_compiled(inline="always")
+def _body_axes(Tw):
+    """The whole torso template's own frame, as rows in template coordinates: forward x =
+    lateral x up, lateral (ShoulderRight -> ShoulderLeft) made normal to up, up
+    (SpineBase -> SpineShoulder)."""
+    up = _sub(_row(Tw, 1), _row(Tw, 0))
+    up = _mul(up, 1.0 / _norm(up))
+    x = _cross(_sub(_row(Tw, 2), _row(Tw, 3)), up)
+    x = _mul(x, 1.0 / _norm(x))
+    return (x, _cross(up, x), up)
 
 
 @_compiled()
-def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2):
+def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2, axes):
     """The body's rotation with its bend relative to the whole torso shrunk towards the bend's
     running mean: per axis by S / (S + C), C the bend's noise variance (``noise`` times the
     point variance ``sigma2``) and S = max(running variance - C, 0) the variance of the real
@@ -505,8 +530,9 @@ def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2):
     the whole torso's long baselines decide). Updates the running mean and variance in
     ``stats`` (6) with weight ``alpha``; returns the rotation (row-major 9-tuple)."""
     R_wt = (R_w[0], R_w[3], R_w[6], R_w[1], R_w[4], R_w[7], R_w[2], R_w[5], R_w[8])
-    bend = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
-                                      R_b[7], R_b[8])))
+    bend_t = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
+                                        R_b[7], R_b[8])))
+    bend = (_dot(axes[0], bend_t), _dot(axes[1], bend_t), _dot(axes[2], bend_t))
     shrunk = [0.0, 0.0, 0.0]
     full = True
     for i in range(3):
@@ -521,8 +547,10 @@ def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2):
         shrunk[i] = stats[i] + w * (bend[i] - stats[i])
     if full:
         return (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6], R_b[7], R_b[8])
+    back = _add(_add(_mul(axes[0], shrunk[0]), _mul(axes[1], shrunk[1])),
+                _mul(axes[2], shrunk[2]))
     return _mat3((R_w[0], R_w[1], R_w[2], R_w[3], R_w[4], R_w[5], R_w[6], R_w[7], R_w[8]),
-                 _exp_rotation((shrunk[0], shrunk[1], shrunk[2])))
+                 _exp_rotation(back))
 
 
 @_compiled(inline="always")
@@ -574,12 +602,13 @@ def _torso_points(p, t, params, state, variant, q):
             if sigma2 > SHRINK_MIN_VARIANCE_M2:
                 iJw = _inverse_sym(_inertia(Tw, kw, use_w, cTw))
                 Rw = (sw[3], sw[4], sw[5], sw[6], sw[7], sw[8], sw[9], sw[10], sw[11])
+                axes = _body_axes(Tw)
                 noise_u = _bend_noise(Tu, ku, use_u, cTu, Tw, use_w, cTw, UPPER_IN_WHOLE,
-                                      _inverse_sym(_inertia(Tu, ku, use_u, cTu)), iJw)
+                                      _inverse_sym(_inertia(Tu, ku, use_u, cTu)), iJw, axes)
                 noise_l = _bend_noise(Tl, kl, use_l, cTl, Tw, use_w, cTw, LOWER_IN_WHOLE,
-                                      _inverse_sym(_inertia(Tl, kl, use_l, cTl)), iJw)
-                Ru = _shrunk_rotation(Rw, Ru, noise_u, bend[3:9], alpha, sigma2)
-                Rl = _shrunk_rotation(Rw, Rl, noise_l, bend[9:15], alpha, sigma2)
+                                      _inverse_sym(_inertia(Tl, kl, use_l, cTl)), iJw, axes)
+                Ru = _shrunk_rotation(Rw, Ru, noise_u, bend[3:9], alpha, sigma2, axes)
+                Rl = _shrunk_rotation(Rw, Rl, noise_l, bend[9:15], alpha, sigma2, axes)
         _template_update(p, WHOLE_BODY, t, tau, sw, ok_w, use_w, cPw)
     elif params[P_SHRINK] != 0.0:     # the whole torso's shape keeps up all the same
         ok_w, use_w, cPw, cTw, ss_w = _template_fit(p, WHOLE_BODY, outlier, sw)
