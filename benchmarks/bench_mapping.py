@@ -6,8 +6,9 @@ states, hand states and face angles; the targets into one array), with the defau
 with ``temporal_filter = "none"``, and the same session through ``map_session``: microseconds
 per frame (fastest of ``FRAME_PASSES`` passes) and the largest difference between the two.
 
-``run()`` poses 100,000 random frames inside NAO's limits (synth.pose_points, non-rigid torso,
-random body orientation) and times :func:`imitate_eval.mapping.galvvj_angles` on all of them
+``run()`` also poses 100,000 random frames inside NAO's limits (synth.pose_points, non-rigid
+torso, random body orientation) and times :func:`imitate_eval.mapping.galvvj_angles` with the
+per-frame formulas (``PER_FRAME_RULES``: independent poses have no history) on all of them
 (the first call, then the best of five), and a plain per-frame implementation (``math`` on
 3-tuples, one frame at a time) on a subset. It reports microseconds per frame, their ratio and
 the largest disagreement between the two. The paper reports 0.033 ms per frame for its mapping
@@ -21,7 +22,7 @@ import time
 
 import numpy as np
 
-from imitate_eval.mapping import CANONICAL_INDEX, GALVVJ_JOINTS, galvvj_angles
+from imitate_eval.mapping import CANONICAL_INDEX, GALVVJ_JOINTS, PER_FRAME_RULES, galvvj_angles
 from imitate_eval.skeleton import JOINT_INDEX
 from imitate_eval.synth import pose_points
 
@@ -221,13 +222,19 @@ def run() -> dict:
           f"{per_frame['default']['map_session_us_per_frame']:.2f} us/frame, largest difference "
           f"{per_frame['default']['max_difference_rad']:.1e} rad; plain formulas in Python "
           f"{per_frame['python_plain_formulas_us_per_frame']:.1f} us/frame")
+    # Independent random poses, one per frame: the per-frame formulas (temporal_filter =
+    # "none"), which the plain Python loop implements too.
     points = _frames(N_FRAMES)
-    galvvj_angles(points[:1000])  # imports and small allocations out of the way
-    first_s = _best_of(lambda: galvvj_angles(points), 1)  # what one pipeline run sees
-    vector_s = _best_of(lambda: galvvj_angles(points), 5)  # steady state
+
+    def batch(frames):
+        return galvvj_angles(frames, rules=PER_FRAME_RULES)
+
+    batch(points[:1000])  # imports and small allocations out of the way
+    first_s = _best_of(lambda: batch(points), 1)  # what one pipeline run sees
+    vector_s = _best_of(lambda: batch(points), 5)  # steady state
     subset = points[:N_LOOP_FRAMES]
     loop_s = _best_of(lambda: _loop(subset), 1)
-    vectorised = galvvj_angles(subset).angles_rad[:, [CANONICAL_INDEX[j] for j in GALVVJ_JOINTS]]
+    vectorised = batch(subset).angles_rad[:, [CANONICAL_INDEX[j] for j in GALVVJ_JOINTS]]
     disagreement = float(np.max(np.abs(vectorised - _loop(subset))))
     first_us = 1e6 * first_s / N_FRAMES
     vector_us = 1e6 * vector_s / N_FRAMES
@@ -243,7 +250,8 @@ def run() -> dict:
         "paper_us_per_frame": 33.0,
         "per_frame": per_frame,
     }
-    print(f"galvvj_angles: {vector_us:.3f} us/frame on {N_FRAMES} frames (first call "
+    print(f"galvvj_angles (per-frame formulas, batch): {vector_us:.3f} us/frame on {N_FRAMES} "
+          f"frames (first call "
           f"{first_us:.3f}); per-frame Python {loop_us:.1f} us/frame; ratio "
           f"{loop_us / vector_us:.0f}x; max disagreement {disagreement:.1e} rad")
     return figures
