@@ -314,6 +314,9 @@ class AngleRules:
     limb_tau_s: float = 10.0
     limb_outlier_m: float = 0.1
     limb_anchor: bool = True
+    #: Knee and ankle on the plane through the hip holding the lower torso's forward axis: only
+    #: for legs without a twist joint (NAO's, HipYawPitch held), :func:`_leg_plane_params`.
+    leg_plane: bool = True
 
     @classmethod
     def from_config(cls, mapping: MappingConfig) -> AngleRules:
@@ -337,7 +340,8 @@ class AngleRules:
                          1.0 if self.bend_shrinkage else 0.0,
                          1.0 if self.limb_fit and self.torso_template else 0.0,
                          self.limb_tau_s, self.limb_outlier_m,
-                         1.0 if self.limb_anchor else 0.0])
+                         1.0 if self.limb_anchor else 0.0,
+                         1.0 if self.leg_plane else 0.0])
 
 
 #: The plain per-frame formulas (``[mapping] temporal_filter = "none"``): no blending, no torso
@@ -352,6 +356,22 @@ _FRAME_KEYS = ("left_upper", "right_upper", "left_lower", "right_lower", "head",
 
 def _initial_angles() -> np.ndarray:
     return np.array([INITIAL_POSTURE_RAD[name] for name in CANONICAL_JOINTS])
+
+
+def _leg_plane_params(params: np.ndarray, spec: np.ndarray | None) -> np.ndarray:
+    """``params`` with the leg plane off for a robot whose legs have a twist joint (the
+    plane holds thigh and tibia only while the hip's yaw is held, as NAO's is): its limb
+    methods are in ``spec`` (``limb_kernels``), None for NAO's own formulas."""
+    if spec is None:
+        return params
+    from . import limb_kernels
+
+    legs = spec[[limb_kernels.BLOCK_LEFT_LEG, limb_kernels.BLOCK_RIGHT_LEG], limb_kernels.L_METHOD]
+    if np.all((legs == limb_kernels.SWING) | (legs == limb_kernels.ABSENT)):
+        return params
+    params = params.copy()
+    params[kernels.P_LEG_PLANE] = 0.0
+    return params
 
 
 def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
@@ -411,7 +431,8 @@ def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
         angles, weights = np.empty((n, len(names))), np.empty((n, len(names)))
         frames = np.empty((n, kernels.N_FRAMES, 3, 3))
         limb_kernels.robot_batch(
-            np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso], rules.params(),
+            np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso],
+            _leg_plane_params(rules.params(), structure.spec),
             np.ascontiguousarray(structure.spec),
             limb_kernels.robot_initial_state(structure.initial_roles,
                                              structure.initial_bend_axes),
@@ -673,7 +694,7 @@ def map_session(session: Session, robot: Robot, config: Config | None = None, *,
     limited = np.empty((n, columns), dtype=bool)
     held = np.zeros((n, k), dtype=bool)    # the step holds hands and head; the rest stay False
     times = np.ascontiguousarray(session.time_s, dtype=np.float64)
-    params = AngleRules.from_config(config.mapping).params()
+    params = _leg_plane_params(AngleRules.from_config(config.mapping).params(), side.spec)
     hands = np.ascontiguousarray(session.hand_state, dtype=np.int8)
     if side.on_robot_axes:
         from . import limb_kernels
@@ -749,7 +770,8 @@ class FrameMapper:
         config = Config() if config is None else config
         self._side = _RobotSide.build(robot, config, torso)
         self._variant = _VARIANT_CODE[torso]
-        self._params = AngleRules.from_config(config.mapping).params()
+        self._params = _leg_plane_params(AngleRules.from_config(config.mapping).params(),
+                                         self._side.spec)
         self._hold_inferred = config.mapping.inferred_policy == "hold"
         self._n = len(self._side.joint_names)
         self.reset()

@@ -93,8 +93,8 @@ _THIGH = (7, 8)
 
 #: Parameters (``params`` array of :func:`galvvj_step`), by position.
 P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER, P_SHRINK = range(8)
-P_LIMB, P_LIMB_TAU, P_LIMB_OUTLIER, P_LIMB_ANCHOR = range(8, 12)
-N_PARAMS = 12
+P_LIMB, P_LIMB_TAU, P_LIMB_OUTLIER, P_LIMB_ANCHOR, P_LEG_PLANE = range(8, 13)
+N_PARAMS = 13
 
 TRIVIAL_M = 1e-12        # a link shorter than this is missing
 NAN = math.nan
@@ -782,7 +782,7 @@ def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
             beta = max(dt / (tau + dt), 1.0 / st[0])
             st[2] += beta * (len1 - st[2])
             st[3] += beta * (len2 - st[3])
-        if c >= 2:
+        if c >= 2 and params[P_LEG_PLANE] != 0.0:
             mid, end = _leg_plane(root, mid, end, x_left if c == 2 else x_right)
         m = _chain_fit(root, mid, end, st[2], st[3])
         e = _on_sphere(m, end, st[3])
@@ -1015,7 +1015,7 @@ def galvvj_batch(points, times, variant, params, state, angles, weights, frames_
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the step, outside any timed region."""
-    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.1, 1.0])
+    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.1, 1.0, 1.0])
     points = np.zeros((2, 25, 3))
     points[:, :, 1] = np.arange(25)[None] * 0.01
     for variant in (SEGMENTED, SINGLE, WORLD):
