@@ -52,9 +52,7 @@ from .mapping_kernels import (
     _dot,
     _finite3,
     _norm,
-    _segment_frames,
     _sub,
-    _torso_points,
     _v,
     _write_frame,
 )
@@ -457,7 +455,7 @@ def _waist(row, head, lower, state, angles, weights):
 
 
 @_compiled()
-def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out):
+def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out, scratch):
     """GA-LVVJ of one frame on a robot's axes.
 
     Args:
@@ -469,13 +467,14 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out):
         state: :data:`ROBOT_STATE_SIZE` floats carried from frame to frame.
         angles, weights: ``(N_ROLES,)`` out (roles the robot lacks or holds: 0 with weight 1).
         frames_out: ``(9, 3, 3)`` out, the frames of ``mapping._FRAME_KEYS``.
+        scratch: ``(50, 3)`` floats the step may overwrite (``mapping_kernels.step_points``:
+            the torso template's and the limb fit's points, and the torso frames).
     """
     for i in range(N_ROLES):
         angles[i] = 0.0
         weights[i] = 1.0
-    q = _torso_points(p, t, params, state)
+    pl, lu, ru, ll, rl, head = mk.step_points(p, t, variant, params, state, scratch)
     ds = params[P_DEGENERATE]
-    lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, 0, lu)
     _write_frame(frames_out, 1, ru)
     _write_frame(frames_out, 2, ll)
@@ -483,7 +482,7 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out):
     _write_frame(frames_out, 4, head)
     parents = (lu, ru, ll, rl)
     for block in range(4):
-        _limb(p, parents[block], spec[block], block, params, state, angles, weights,
+        _limb(pl, parents[block], spec[block], block, params, state, angles, weights,
               frames_out)
     # Head pitch from Neck->Head in the head frame, by projection about the pitch axis (NAO's
     # convention: forward tilt positive; the robot column's sign turns it into the robot's).
@@ -506,9 +505,10 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out):
 @_compiled()
 def robot_batch(points, times, variant, params, spec, state, angles, weights, frames_out):
     """:func:`robot_step` over ``points (n, 25, 3)``; ``state`` carried in and left at the end."""
+    scratch = np.empty((2 * mk.N_POINTS, 3))
     for k in range(points.shape[0]):
         robot_step(points[k], times[k], variant, params, spec, state, angles[k], weights[k],
-                   frames_out[k])
+                   frames_out[k], scratch)
 
 
 @_compiled()
@@ -517,49 +517,44 @@ def robot_map_batch(points, times, variant, params, spec, state, face, hands, us
                     max_jump, turn_rad, tstate, angles, weights, frames_out, human, target,
                     limited, held):
     """:func:`robot_step` and ``mapping_kernels.targets_step`` over every frame."""
+    scratch = np.empty((2 * mk.N_POINTS, 3))
     for k in range(points.shape[0]):
         robot_step(points[k], times[k], variant, params, spec, state, angles[k], weights[k],
-                   frames_out[k])
+                   frames_out[k], scratch)
         mk.targets_step(angles[k], points[k], face[k], hands[k], use_face, canon, sign, offset,
                         lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
                         turn_rad, tstate, human[k], target[k], limited[k], held[k])
 
 
 def pack_robot_context(variant, params, spec, state, canon, sign, offset, lower, upper, kind,
-                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate):
-    """``(floats, ints)``: what :func:`robot_frame_step` keeps from frame to frame."""
+                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
+                       hold_inferred=False):
+    """``(floats, ints)``: what :func:`robot_frame_step` keeps from frame to frame, with every
+    scratch array of a step (the layout of ``mapping_kernels.pack_frame_context``, the robot's
+    ``spec`` after the limits). ``hold_inferred``: inferred points are not used."""
     columns, n_links, width = len(canon), len(link_a), joint_links.shape[1]
-    ints = np.concatenate([[variant, columns, n_links, width], canon, kind, periodic, link_a,
-                           link_b, joint_links.ravel()]).astype(np.int64)
-    scratch = np.zeros(2 * N_ROLES + 9 * mk.N_FRAMES + columns)
+    flags = np.zeros(columns + mk.N_CANONICAL)          # limited, held (as 0/1)
+    ints = np.concatenate([[variant, columns, n_links, width, int(hold_inferred)], canon, kind,
+                           periodic, link_a, link_b, joint_links.ravel(), flags]).astype(np.int64)
+    scratch = np.zeros(2 * N_ROLES + 9 * mk.N_FRAMES + columns + 3 * 3 * mk.N_POINTS)
     floats = np.concatenate([params, [max_jump, turn_rad], sign, offset, lower, upper,
                              np.ravel(spec), state, tstate, scratch]).astype(np.float64)
     return floats, ints
 
 
 @_compiled()
-def robot_frame_step(points, t, face, hands, use_face, floats, ints, out):
+def robot_frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     """:func:`robot_step` and ``targets_step`` of one frame, their fixed arguments and state in
-    the buffers of :func:`pack_robot_context`; the targets into ``out``."""
-    variant, columns, n_links, width = ints[0], ints[1], ints[2], ints[3]
-    o = 4
-    canon = ints[o:o + columns]
-    kind = ints[o + columns:o + 2 * columns]
-    periodic = ints[o + 2 * columns:o + 3 * columns] != 0
-    o += 3 * columns
-    link_a = ints[o:o + n_links]
-    link_b = ints[o + n_links:o + 2 * n_links]
-    o += 2 * n_links
-    joint_links = ints[o:o + N_ROLES * width].reshape(N_ROLES, width)
-    n_params = mk.N_PARAMS
-    params = floats[0:n_params]
-    max_jump, turn_rad = floats[n_params], floats[n_params + 1]
-    o = n_params + 2
-    sign = floats[o:o + columns]
-    offset = floats[o + columns:o + 2 * columns]
-    lower = floats[o + 2 * columns:o + 3 * columns]
-    upper = floats[o + 3 * columns:o + 4 * columns]
-    o += 4 * columns
+    the buffers of :func:`pack_robot_context`; the targets into ``out``. ``joint_state``,
+    ``hand_state`` and ``face`` may each be None (``mapping_kernels.frame_step``). Returns
+    False (and computes nothing) where ``points`` is not ``(25, 3)`` or ``out`` has not one
+    value per target."""
+    variant, columns, n_links = ints[0], ints[1], ints[2]
+    if (points.shape[0] != mk.N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
+            or (joint_state is not None and joint_state.shape[0] != mk.N_POINTS)):
+        return False
+    (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
+     turn_rad, sign, offset, lower, upper, o) = mk.unpack_context(floats, ints, N_ROLES)
     spec = floats[o:o + N_BLOCKS * SPEC_WIDTH].reshape(N_BLOCKS, SPEC_WIDTH)
     o += N_BLOCKS * SPEC_WIDTH
     state = floats[o:o + ROBOT_STATE_SIZE]
@@ -573,10 +568,13 @@ def robot_frame_step(points, t, face, hands, use_face, floats, ints, out):
     frames = floats[o:o + 9 * mk.N_FRAMES].reshape(mk.N_FRAMES, 3, 3)
     o += 9 * mk.N_FRAMES
     human = floats[o:o + columns]
-    limited = np.zeros(columns, dtype=np.bool_)
-    held = np.zeros(mk.N_CANONICAL, dtype=np.bool_)
-    robot_step(points, t, variant, params, spec, state, angles, weights, frames)
-    mk.targets_step(angles, points, face, hands, use_face, canon, sign, offset, lower, upper,
-                    kind, periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
-                    human, out, limited, held)
-    return out
+    o += columns
+    scratch = floats[o:o + 6 * mk.N_POINTS].reshape(2 * mk.N_POINTS, 3)
+    o += 6 * mk.N_POINTS
+    p = mk.usable_points(points, joint_state, ints[4] != 0,
+                         floats[o:o + 3 * mk.N_POINTS].reshape(mk.N_POINTS, 3))
+    robot_step(p, t, variant, params, spec, state, angles, weights, frames, scratch)
+    mk.frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                     periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
+                     out, limited, held)
+    return True

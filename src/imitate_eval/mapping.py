@@ -296,7 +296,10 @@ class AngleRules:
     (:func:`~imitate_eval.continuity.conditioning_weight`); ``max_hyperextension_rad``: a knee
     bent more than this is flexed forwards whatever the projection's sign; ``torso_template``:
     the torso frames are built from the two rigid bodies of the torso fitted to their averaged
-    shapes (:mod:`imitate_eval.mapping_kernels`), with ``template_tau_s`` and ``outlier_m``.
+    shapes (:mod:`imitate_eval.mapping_kernels`), with ``template_tau_s`` and ``outlier_m``,
+    for the segmented torso (the one-frame variants use the measured points); ``bend_shrinkage``:
+    each body's bend relative to the whole torso is shrunk towards its running mean as far as
+    the fits' noise explains its variation (docs/mapping.md, "The torso template").
     """
 
     degenerate_sin: float = 1e-3
@@ -306,6 +309,14 @@ class AngleRules:
     torso_template: bool = True
     template_tau_s: float = 3.0
     outlier_m: float = 0.06
+    bend_shrinkage: bool = True
+    limb_fit: bool = True
+    limb_tau_s: float = 10.0
+    limb_outlier_m: float = 0.1
+    limb_anchor: bool = True
+    #: Knee and ankle on the plane through the hip holding the lower torso's forward axis: only
+    #: for legs without a twist joint (NAO's, HipYawPitch held), :func:`_leg_plane_params`.
+    leg_plane: bool = True
 
     @classmethod
     def from_config(cls, mapping: MappingConfig) -> AngleRules:
@@ -316,18 +327,26 @@ class AngleRules:
                    max_hyperextension_rad=mapping.max_hyperextension_rad,
                    torso_template=mapping.temporal_filter == "torso-template",
                    template_tau_s=mapping.torso_template_tau_s,
-                   outlier_m=mapping.torso_outlier_m)
+                   outlier_m=mapping.torso_outlier_m,
+                   bend_shrinkage=mapping.torso_bend_shrinkage,
+                   limb_fit=mapping.limb_fit and mapping.temporal_filter == "torso-template",
+                   limb_tau_s=mapping.limb_length_tau_s, limb_outlier_m=mapping.limb_outlier_m)
 
     def params(self) -> np.ndarray:
         """The kernel's parameter array (``mapping_kernels.P_*``)."""
         return np.array([self.degenerate_sin, self.ill_sin, self.well_sin,
                          self.max_hyperextension_rad, 1.0 if self.torso_template else 0.0,
-                         self.template_tau_s, self.outlier_m])
+                         self.template_tau_s, self.outlier_m,
+                         1.0 if self.bend_shrinkage else 0.0,
+                         1.0 if self.limb_fit and self.torso_template else 0.0,
+                         self.limb_tau_s, self.limb_outlier_m,
+                         1.0 if self.limb_anchor else 0.0,
+                         1.0 if self.leg_plane else 0.0])
 
 
 #: The plain per-frame formulas (``[mapping] temporal_filter = "none"``): no blending, no torso
 #: template.
-PER_FRAME_RULES = AngleRules(ill_sin=0.0, well_sin=0.0, torso_template=False)
+PER_FRAME_RULES = AngleRules(ill_sin=0.0, well_sin=0.0, torso_template=False, limb_fit=False)
 
 _VARIANT_CODE = {"segmented": kernels.SEGMENTED, "single": kernels.SINGLE,
                  "world": kernels.WORLD}
@@ -337,6 +356,22 @@ _FRAME_KEYS = ("left_upper", "right_upper", "left_lower", "right_lower", "head",
 
 def _initial_angles() -> np.ndarray:
     return np.array([INITIAL_POSTURE_RAD[name] for name in CANONICAL_JOINTS])
+
+
+def _leg_plane_params(params: np.ndarray, spec: np.ndarray | None) -> np.ndarray:
+    """``params`` with the leg plane off for a robot whose legs have a twist joint (the
+    plane holds thigh and tibia only while the hip's yaw is held, as NAO's is): its limb
+    methods are in ``spec`` (``limb_kernels``), None for NAO's own formulas."""
+    if spec is None:
+        return params
+    from . import limb_kernels
+
+    legs = spec[[limb_kernels.BLOCK_LEFT_LEG, limb_kernels.BLOCK_RIGHT_LEG], limb_kernels.L_METHOD]
+    if np.all((legs == limb_kernels.SWING) | (legs == limb_kernels.ABSENT)):
+        return params
+    params = params.copy()
+    params[kernels.P_LEG_PLANE] = 0.0
+    return params
 
 
 def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
@@ -396,7 +431,8 @@ def galvvj_angles(points_m: np.ndarray, *, degenerate_sin: float | None = None,
         angles, weights = np.empty((n, len(names))), np.empty((n, len(names)))
         frames = np.empty((n, kernels.N_FRAMES, 3, 3))
         limb_kernels.robot_batch(
-            np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso], rules.params(),
+            np.ascontiguousarray(points_m), times, _VARIANT_CODE[torso],
+            _leg_plane_params(rules.params(), structure.spec),
             np.ascontiguousarray(structure.spec),
             limb_kernels.robot_initial_state(structure.initial_roles,
                                              structure.initial_bend_axes),
@@ -658,7 +694,7 @@ def map_session(session: Session, robot: Robot, config: Config | None = None, *,
     limited = np.empty((n, columns), dtype=bool)
     held = np.zeros((n, k), dtype=bool)    # the step holds hands and head; the rest stay False
     times = np.ascontiguousarray(session.time_s, dtype=np.float64)
-    params = AngleRules.from_config(config.mapping).params()
+    params = _leg_plane_params(AngleRules.from_config(config.mapping).params(), side.spec)
     hands = np.ascontiguousarray(session.hand_state, dtype=np.int8)
     if side.on_robot_axes:
         from . import limb_kernels
@@ -715,13 +751,15 @@ class FrameMapper:
     (:func:`mapping_kernels.galvvj_step` and :func:`~mapping_kernels.targets_step`), so a
     session fed frame by frame gives the same targets, bit for bit. ``map_frame`` returns the
     targets of :attr:`joint_names` (radians, in the robot's convention and limits; the hands'
-    opening fractions).
+    opening fractions). One call is one compiled call on buffers made once: nothing is built
+    per frame but, without ``out=``, the returned array.
 
     Example::
 
         mapper = FrameMapper(load_robot("nao"))
-        for points, t in kinect_stream:            # (25, 3) camera metres, seconds
-            targets = mapper.map_frame(points, t)
+        targets = np.empty(len(mapper.joint_names))
+        for points, t in kinect_stream:            # (25, 3) float64 camera metres, seconds
+            mapper.map_frame(points, t, out=targets)
     """
 
     def __init__(self, robot: Any, config: Config | None = None, *,
@@ -732,10 +770,10 @@ class FrameMapper:
         config = Config() if config is None else config
         self._side = _RobotSide.build(robot, config, torso)
         self._variant = _VARIANT_CODE[torso]
-        self._params = AngleRules.from_config(config.mapping).params()
+        self._params = _leg_plane_params(AngleRules.from_config(config.mapping).params(),
+                                         self._side.spec)
         self._hold_inferred = config.mapping.inferred_policy == "hold"
-        self._no_face = np.full(3, np.nan)
-        self._unknown_hands = np.zeros(2, dtype=np.int8)
+        self._n = len(self._side.joint_names)
         self.reset()
 
     @property
@@ -751,43 +789,43 @@ class FrameMapper:
             self._step = limb_kernels.robot_frame_step
             self._floats, self._ints = limb_kernels.pack_robot_context(
                 self._variant, self._params, side.spec, side.angle_state(), *side.args(),
-                side.target_state())
+                side.target_state(), self._hold_inferred)
             return
         self._step = kernels.frame_step
         self._floats, self._ints = kernels.pack_frame_context(
             self._variant, self._params, side.angle_state(), *side.args(),
-            side.target_state())
+            side.target_state(), self._hold_inferred)
 
     def map_frame(self, points_m: np.ndarray, time_s: float, *,
                   joint_state: np.ndarray | None = None,
-                  hand_state: tuple[int, int] | np.ndarray | None = None,
-                  face_angles_rad: np.ndarray | None = None) -> np.ndarray:
+                  hand_state: np.ndarray | None = None,
+                  face_angles_rad: np.ndarray | None = None,
+                  out: np.ndarray | None = None) -> np.ndarray:
         """The targets of one frame.
 
         Args:
-            points_m: ``(25, 3)`` Kinect camera-space metres, SDK order; NaN where missing.
+            points_m: ``(25, 3)`` float64 Kinect camera-space metres, SDK order; NaN where
+                missing.
             time_s: the frame's time (s), increasing from call to call.
-            joint_state: ``(25,)`` Kinect tracking states (default: every finite point
+            joint_state: ``(25,)`` integer Kinect tracking states (default: every finite point
                 tracked); untracked points (and inferred ones under the "hold" policy) are
                 not used.
-            hand_state: the two Kinect hand states (left, right); default unknown (the hands
-                keep their last opening).
-            face_angles_rad: face-tracking (pitch, yaw, roll) for the head; default: HeadPitch
-                from the Neck->Head vector.
+            hand_state: ``(2,)`` integer Kinect hand states (left, right); default unknown
+                (the hands keep their last opening).
+            face_angles_rad: ``(3,)`` face-tracking (pitch, yaw, roll) for the head; default:
+                HeadPitch from the Neck->Head vector.
+            out: a float64 array of ``len(joint_names)`` to write the targets into (the
+                fastest call); default a new array.
 
         Returns:
-            A new ``(k,)`` array of targets, in :attr:`joint_names` order.
+            ``out`` (or the new array): the targets in :attr:`joint_names` order.
         """
-        points = points_m
-        if joint_state is not None:
-            state = np.asarray(joint_state)
-            usable = (state == 2) | (state == 1) if not self._hold_inferred else state == 2
-            points = np.where(usable[:, None], points_m, np.nan)
-        if face_angles_rad is None:
-            face, use_face = self._no_face, False
-        else:
-            face, use_face = face_angles_rad, True
-        hands = self._unknown_hands if hand_state is None else hand_state
-        return self._step(points, time_s, face, hands, use_face, self._floats, self._ints,
-                          np.empty(len(self._side.joint_names)))
-
+        if out is None:
+            out = np.empty(self._n)
+        if not self._step(points_m, time_s, joint_state, hand_state, face_angles_rad,
+                          self._floats, self._ints, out):
+            raise ValueError(f"map_frame: points_m must be (25, 3), joint_state (25,) and out "
+                             f"({self._n},); got {np.shape(points_m)}, "
+                             f"{None if joint_state is None else np.shape(joint_state)}, "
+                             f"{np.shape(out)}")
+        return out

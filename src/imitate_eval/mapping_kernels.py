@@ -58,12 +58,23 @@ ANKLE = (JOINT_INDEX["AnkleLeft"], JOINT_INDEX["AnkleRight"])
 #: spine piece: together they give the body's normal.
 UPPER_BODY = np.array([SPINE_MID, SPINE_SHOULDER, SHOULDER[0], SHOULDER[1], NECK])
 LOWER_BODY = np.array([SPINE_BASE, SPINE_MID, HIP[0], HIP[1]])
+#: The whole torso as one rigid body (the bend shrinkage's long baselines), and where each
+#: point of the two bodies sits in it.
+WHOLE_BODY = np.array([SPINE_BASE, SPINE_SHOULDER, SHOULDER[0], SHOULDER[1], SPINE_MID, NECK,
+                       HIP[0], HIP[1]])
+UPPER_IN_WHOLE = np.array([4, 1, 2, 3, 5])
+LOWER_IN_WHOLE = np.array([0, 4, 6, 7])
 BODY_BOTTOM, BODY_TOP, BODY_LEFT, BODY_RIGHT = 0, 1, 2, 3
+#: Below this point variance (m^2: 1 um of residual) the points are taken as noise-free and
+#: no bend is shrunk (an ideal skeleton maps exactly).
+SHRINK_MIN_VARIANCE_M2 = 1e-12
 #: Distance of the virtual normal point from the body's centroid (m): the size of a body.
 NORMAL_POINT_M = 0.15
 
 #: Torso variants, as codes.
 SEGMENTED, SINGLE, WORLD = 0, 1, 2
+#: Kinect points per frame.
+N_POINTS = len(JOINT_INDEX)
 
 #: Canonical joints of the output, in ``mapping.CANONICAL_JOINTS`` order: per side the shoulder
 #: pitch and roll, elbow yaw and roll, wrist yaw, hand, (left only) hip yaw-pitch, hip roll and
@@ -81,8 +92,9 @@ _UPPER_ARM = (5, 6)
 _THIGH = (7, 8)
 
 #: Parameters (``params`` array of :func:`galvvj_step`), by position.
-P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER = range(7)
-N_PARAMS = 7
+P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER, P_SHRINK = range(8)
+P_LIMB, P_LIMB_TAU, P_LIMB_OUTLIER, P_LIMB_ANCHOR, P_LEG_PLANE = range(8, 13)
+N_PARAMS = 13
 
 TRIVIAL_M = 1e-12        # a link shorter than this is missing
 NAN = math.nan
@@ -90,12 +102,18 @@ NAN = math.nan
 # State layout (``state`` array), by offset.
 S_LAST = 0                             # the canonical angles of the frame before (25)
 S_WORLD = 25                           # world frame: set flag, then x, y, z axes (1 + 9)
-_UPPER_SLOTS = len(UPPER_BODY)
-_LOWER_SLOTS = len(LOWER_BODY)
 # A template: set flag, frames fitted, time of the last fit, R (9), then the shape (3 per point).
 S_UPPER = 35
-S_LOWER = S_UPPER + 12 + 3 * _UPPER_SLOTS
-STATE_SIZE = S_LOWER + 12 + 3 * _LOWER_SLOTS
+S_LOWER = S_UPPER + 12 + 3 * len(UPPER_BODY)
+S_WHOLE = S_LOWER + 12 + 3 * len(LOWER_BODY)
+# The bend shrinkage: frames, time of the last, the points' variance, then per body (upper,
+# lower) the running mean and variance of its bend (3 + 3).
+S_BEND = S_WHOLE + 12 + 3 * len(WHOLE_BODY)
+# The limb chains (left arm, right arm, left leg, right leg): frames, time of the last, the
+# running lengths of the two bones, their lengths in the last plausible frame.
+S_LIMB = S_BEND + 15
+LIMB_STATE = 6
+STATE_SIZE = S_LIMB + 4 * LIMB_STATE
 
 
 def initial_state(initial_angles: np.ndarray) -> np.ndarray:
@@ -179,13 +197,18 @@ def _torso_frame(z_vec, side_vec, sign, ds):
 # --------------------------------------------------------------------------------------------
 # The torso template
 
-@_compiled()
+@_compiled(inline="always")
+def _row(T, a):
+    return (T[a, 0], T[a, 1], T[a, 2])
+
+
+@_compiled(inline="always")
 def _rotate(R, a):
     return (R[0] * a[0] + R[1] * a[1] + R[2] * a[2], R[3] * a[0] + R[4] * a[1] + R[5] * a[2],
             R[6] * a[0] + R[7] * a[1] + R[8] * a[2])
 
 
-@_compiled()
+@_compiled(inline="always")
 def _rotate_back(R, a):
     return (R[0] * a[0] + R[3] * a[1] + R[6] * a[2], R[1] * a[0] + R[4] * a[1] + R[7] * a[2],
             R[2] * a[0] + R[5] * a[1] + R[8] * a[2])
@@ -193,8 +216,8 @@ def _rotate_back(R, a):
 
 @_compiled()
 def _kabsch_svd(p, body, T, use, cP, cT, R):
-    """The least-squares rotation by SVD (Kabsch), where Gauss-Newton from the last rotation
-    does not converge (the first fits, a body seen again after a long gap)."""
+    """The least-squares rotation by SVD (Kabsch), where the polar iteration fails (a
+    cross-covariance that is singular or would give a reflection)."""
     H = np.zeros((3, 3))
     for a in range(len(body)):
         if use & (1 << a):
@@ -213,12 +236,12 @@ def _kabsch_svd(p, body, T, use, cP, cT, R):
 
 @_compiled()
 def _polar_rotation(m, R):
-    """The rotation nearest the 3x3 matrix ``m`` (row-major (9,)), into ``R``: its orthogonal
-    polar factor by Newton's iteration with determinant scaling (Higham), quadratic from the
-    start. False where ``m`` is singular or the factor is a reflection (then SVD decides)."""
-    x = m.copy()
+    """The rotation nearest the 3x3 matrix ``m`` (a row-major 9-tuple), into ``R``: its
+    orthogonal polar factor by Newton's iteration with determinant scaling (Higham), quadratic
+    from the start. False where ``m`` is singular or the factor is a reflection (then SVD
+    decides)."""
+    a, b, c, d, e, f, g, h, i = m
     for _ in range(20):
-        a, b, c, d, e, f, g, h, i = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8]
         # The inverse transpose is the cofactor matrix over the determinant.
         c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
         c10, c11, c12 = c * h - b * i, a * i - c * g, b * g - a * h
@@ -229,21 +252,17 @@ def _polar_rotation(m, R):
         # Scaling speeds up the first steps; near convergence |det| is 1 and it is left out.
         zeta = abs(det) ** (-1.0 / 3.0) if abs(abs(det) - 1.0) > 1e-3 else 1.0
         u, v = 0.5 * zeta, 0.5 / (zeta * det)
-        new = (u * a + v * c00, u * b + v * c01, u * c + v * c02,
-               u * d + v * c10, u * e + v * c11, u * f + v * c12,
-               u * g + v * c20, u * h + v * c21, u * i + v * c22)
-        change = 0.0
-        for k in range(9):
-            change = max(change, abs(new[k] - x[k]))
-            x[k] = new[k]
+        na, nb, nc = u * a + v * c00, u * b + v * c01, u * c + v * c02
+        nd, ne, nf = u * d + v * c10, u * e + v * c11, u * f + v * c12
+        ng, nh, ni = u * g + v * c20, u * h + v * c21, u * i + v * c22
+        change = max(abs(na - a), abs(nb - b), abs(nc - c), abs(nd - d), abs(ne - e),
+                     abs(nf - f), abs(ng - g), abs(nh - h), abs(ni - i))
+        a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
         if change < 1e-13:          # quadratic: the next step would be at rounding level
             break
-    det = (x[0] * (x[4] * x[8] - x[5] * x[7]) - x[1] * (x[3] * x[8] - x[5] * x[6])
-           + x[2] * (x[3] * x[7] - x[4] * x[6]))
-    if not det > 0.0:
+    if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
         return False
-    for k in range(9):
-        R[k] = x[k]
+    R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8] = a, b, c, d, e, f, g, h, i
     return True
 
 
@@ -251,7 +270,8 @@ def _polar_rotation(m, R):
 def _fit(p, body, T, use, R):
     """Fit rotation ``R`` (in place) and the centroids: ``p_i - cP ~ R (T_i - cT)`` over the
     points whose bits are set in ``use`` (least squares: the rotation nearest the
-    cross-covariance, Kabsch's problem). Returns (cP, cT, worst point, its residual, ok)."""
+    cross-covariance, Kabsch's problem). Returns (cP, cT, worst point, its residual, the sum of
+    squared residuals, ok)."""
     k = len(body)
     count = 0
     cP = (0.0, 0.0, 0.0)
@@ -260,19 +280,25 @@ def _fit(p, body, T, use, R):
         if use & (1 << a):
             count += 1
             cP = _add(cP, _v(p, body[a]))
-            cT = _add(cT, (T[a, 0], T[a, 1], T[a, 2]))
+            cT = _add(cT, _row(T, a))
     if count < 3:
-        return cP, cT, -1, 0.0, False
+        return cP, cT, -1, 0.0, 0.0, False
     cP = _mul(cP, 1.0 / count)
     cT = _mul(cT, 1.0 / count)
-    m = np.zeros(9)                  # sum of (p_i - cP) (T_i - cT)^T
+    m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = m8 = 0.0   # sum of (p_i - cP) (T_i - cT)^T
     for a in range(k):
         if use & (1 << a):
             b = _sub(_v(p, body[a]), cP)
-            t = _sub((T[a, 0], T[a, 1], T[a, 2]), cT)
-            for i in range(3):
-                for j in range(3):
-                    m[3 * i + j] += b[i] * t[j]
+            t = _sub(_row(T, a), cT)
+            m0 += b[0] * t[0]
+            m1 += b[0] * t[1]
+            m2 += b[0] * t[2]
+            m3 += b[1] * t[0]
+            m4 += b[1] * t[1]
+            m5 += b[1] * t[2]
+            m6 += b[2] * t[0]
+            m7 += b[2] * t[1]
+            m8 += b[2] * t[2]
     # Each torso body is nearly flat (spine and shoulder or hip line in the frontal plane), so
     # the cross-covariance is nearly of rank 2 and noise can flip its determinant. A virtual
     # point along the body's normal (lateral x vertical, which turns with the body) makes it
@@ -281,70 +307,95 @@ def _fit(p, body, T, use, R):
     if use & axes == axes:
         bn = _cross(_sub(_v(p, body[BODY_LEFT]), _v(p, body[BODY_RIGHT])),
                     _sub(_v(p, body[BODY_TOP]), _v(p, body[BODY_BOTTOM])))
-        tn = _cross(_sub((T[BODY_LEFT, 0], T[BODY_LEFT, 1], T[BODY_LEFT, 2]),
-                         (T[BODY_RIGHT, 0], T[BODY_RIGHT, 1], T[BODY_RIGHT, 2])),
-                    _sub((T[BODY_TOP, 0], T[BODY_TOP, 1], T[BODY_TOP, 2]),
-                         (T[BODY_BOTTOM, 0], T[BODY_BOTTOM, 1], T[BODY_BOTTOM, 2])))
+        tn = _cross(_sub(_row(T, BODY_LEFT), _row(T, BODY_RIGHT)),
+                    _sub(_row(T, BODY_TOP), _row(T, BODY_BOTTOM)))
         bl, tl = _norm(bn), _norm(tn)
         if bl > 0.0 and tl > 0.0:
-            bn = _mul(bn, NORMAL_POINT_M / bl)
-            tn = _mul(tn, NORMAL_POINT_M / tl)
-            for i in range(3):
-                for j in range(3):
-                    m[3 * i + j] += bn[i] * tn[j]
-    if not _polar_rotation(m, R):
+            s = NORMAL_POINT_M * NORMAL_POINT_M / (bl * tl)
+            m0 += s * bn[0] * tn[0]
+            m1 += s * bn[0] * tn[1]
+            m2 += s * bn[0] * tn[2]
+            m3 += s * bn[1] * tn[0]
+            m4 += s * bn[1] * tn[1]
+            m5 += s * bn[1] * tn[2]
+            m6 += s * bn[2] * tn[0]
+            m7 += s * bn[2] * tn[1]
+            m8 += s * bn[2] * tn[2]
+    # Warm start: the polar factor of R0^T M is R0^T times that of M, and with R0 the last
+    # frame's rotation R0^T M is nearly symmetric positive definite, where Newton's iteration
+    # needs two or three steps instead of six or more.
+    r0 = (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8])
+    near = _mat3((r0[0], r0[3], r0[6], r0[1], r0[4], r0[7], r0[2], r0[5], r0[8]),
+                 (m0, m1, m2, m3, m4, m5, m6, m7, m8))
+    if _polar_rotation(near, R):
+        turned = _mat3(r0, (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8]))
+        for i in range(9):
+            R[i] = turned[i]
+    else:
         _kabsch_svd(p, body, T, use, cP, cT, R)
-    worst, worst_r = -1, 0.0
+    worst, worst_r, ss = -1, 0.0, 0.0
     for a in range(k):
         if use & (1 << a):
-            arm = _rotate(R, _sub((T[a, 0], T[a, 1], T[a, 2]), cT))
-            r = _norm(_sub(_sub(_v(p, body[a]), cP), arm))
-            if r > worst_r:
-                worst, worst_r = a, r
-    return cP, cT, worst, worst_r, True
+            arm = _rotate(R, _sub(_row(T, a), cT))
+            res = _sub(_sub(_v(p, body[a]), cP), arm)
+            r2 = _dot(res, res)
+            ss += r2
+            if r2 > worst_r:
+                worst, worst_r = a, r2
+    return cP, cT, worst, math.sqrt(worst_r), ss, True
 
 
 @_compiled()
-def _template_step(p, body, t, tau_s, outlier_m, st, out):
-    """One rigid body of the torso template: ``out (k, 3)`` its fitted points (the measured
-    ones, NaN where missing, until the template exists). ``st``: the body's state slice."""
+def _template_fit(p, body, outlier_m, st):
+    """Fit one rigid body's template to the frame (its state slice ``st``; the rotation into
+    ``st[3:12]``). Returns (fitted, points used (bits), cP, cT, sum of squared residuals)."""
     k = len(body)
     present = 0
     for a in range(k):
         if _finite3(_v(p, body[a])):
             present |= 1 << a
-    R = st[3:12]
-    T = st[12:12 + 3 * k].reshape(k, 3)
+    zero = (0.0, 0.0, 0.0)
     if st[0] == 0.0:
-        for a in range(k):
-            for i in range(3):
-                out[a, i] = p[body[a], i]
-        if present == (1 << k) - 1:
-            st[0], st[1], st[2] = 1.0, 0.0, t
-            for i in range(9):
-                R[i] = 1.0 if i % 4 == 0 else 0.0
-            for a in range(k):
-                for i in range(3):
-                    T[a, i] = p[body[a], i]
-        return
+        return False, present, zero, zero, 0.0
+    T = st[12:12 + 3 * k].reshape(k, 3)
+    R = st[3:12]
     use = present
-    cP, cT, worst, worst_r, ok = _fit(p, body, T, use, R)
+    cP, cT, worst, worst_r, ss, ok = _fit(p, body, T, use, R)
     count = 0
     for a in range(k):
         if use & (1 << a):
             count += 1
     if ok and worst_r > outlier_m and count >= 4:
         use &= ~(1 << worst)        # a leaping point: fitted again without it
-        cP, cT, worst, worst_r, ok = _fit(p, body, T, use, R)
-    if not ok:
-        for a in range(k):
-            for i in range(3):
-                out[a, i] = p[body[a], i]
+        cP, cT, worst, worst_r, ss, ok = _fit(p, body, T, use, R)
+    return ok, use, cP, cT, ss
+
+
+@_compiled()
+def _template_update(p, body, t, tau_s, st, fitted, use, cP):
+    """The template's shape follows the fitted body slowly: a running mean at first, then an
+    exponential memory of ``tau_s``; it starts from the first frame with every point."""
+    k = len(body)
+    T = st[12:12 + 3 * k].reshape(k, 3)
+    if st[0] == 0.0:
+        if use == (1 << k) - 1:
+            st[0], st[1], st[2] = 1.0, 0.0, t
+            for i in range(9):
+                st[3 + i] = 1.0 if i % 4 == 0 else 0.0
+            for a in range(k):
+                for i in range(3):
+                    T[a, i] = p[body[a], i]
         return
+    if not fitted:
+        return
+    R = st[3:12]
+    cT = (0.0, 0.0, 0.0)
+    count = 0
     for a in range(k):
-        fitted = _add(cP, _rotate(R, _sub((T[a, 0], T[a, 1], T[a, 2]), cT)))
-        out[a, 0], out[a, 1], out[a, 2] = fitted
-    # The shape follows slowly: a running mean at first, then an exponential memory of tau_s.
+        if use & (1 << a):
+            count += 1
+            cT = _add(cT, _row(T, a))
+    cT = _mul(cT, 1.0 / count)
     dt = max(t - st[2], 0.0)
     st[1] += 1.0
     st[2] = t
@@ -356,32 +407,414 @@ def _template_step(p, body, t, tau_s, outlier_m, st, out):
                 T[a, i] += beta * (local[i] - T[a, i])
 
 
+@_compiled(inline="always")
+def _inertia(T, k, use, cT):
+    """``sum (|r|^2 I - r r^T)`` of the template points ``r = T_a - cT`` in ``use``, as
+    (xx, yy, zz, xy, xz, yz)."""
+    xx = yy = zz = xy = xz = yz = 0.0
+    for a in range(k):
+        if use & (1 << a):
+            r = _sub(_row(T, a), cT)
+            xx += r[1] * r[1] + r[2] * r[2]
+            yy += r[0] * r[0] + r[2] * r[2]
+            zz += r[0] * r[0] + r[1] * r[1]
+            xy -= r[0] * r[1]
+            xz -= r[0] * r[2]
+            yz -= r[1] * r[2]
+    return xx, yy, zz, xy, xz, yz
+
+
+@_compiled(inline="always")
+def _inverse_sym(s):
+    """Inverse of the symmetric 3x3 (xx, yy, zz, xy, xz, yz), as a row-major 9-tuple."""
+    xx, yy, zz, xy, xz, yz = s
+    c00, c11, c22 = yy * zz - yz * yz, xx * zz - xz * xz, xx * yy - xy * xy
+    c01, c02, c12 = xz * yz - xy * zz, xy * yz - xz * yy, xy * xz - xx * yz
+    det = xx * c00 + xy * c01 + xz * c02
+    f = 1.0 / det
+    return (c00 * f, c01 * f, c02 * f, c01 * f, c11 * f, c12 * f, c02 * f, c12 * f, c22 * f)
+
+
+@_compiled(inline="always")
+def _mat3(A, B):
+    """Row-major 3x3 product of 9-tuples."""
+    return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
+            A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
+            A[3] * B[0] + A[4] * B[3] + A[5] * B[6], A[3] * B[1] + A[4] * B[4] + A[5] * B[7],
+            A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
+            A[6] * B[0] + A[7] * B[3] + A[8] * B[6], A[6] * B[1] + A[7] * B[4] + A[8] * B[7],
+            A[6] * B[2] + A[7] * B[5] + A[8] * B[8])
+
+
+@_compiled(inline="always")
+def _log_rotation(R):
+    """Rotation vector of the row-major rotation 9-tuple ``R``."""
+    w = (R[7] - R[5], R[2] - R[6], R[3] - R[1])
+    s = 0.5 * _norm(w)
+    angle = math.atan2(s, 0.5 * (R[0] + R[4] + R[8] - 1.0))
+    return _mul(w, 0.5 * angle / s if s > 1e-12 else 0.5)
+
+
+@_compiled(inline="always")
+def _exp_rotation(b):
+    """Row-major rotation 9-tuple of the rotation vector ``b`` (Rodrigues)."""
+    angle = _norm(b)
+    if angle < 1e-12:
+        return (1.0, -b[2], b[1], b[2], 1.0, -b[0], -b[1], b[0], 1.0)
+    x, y, z = _mul(b, 1.0 / angle)
+    c, s = math.cos(angle), math.sin(angle)
+    v = 1.0 - c
+    return (c + x * x * v, x * y * v - z * s, x * z * v + y * s,
+            x * y * v + z * s, c + y * y * v, y * z * v - x * s,
+            x * z * v - y * s, y * z * v + x * s, c + z * z * v)
+
+
+@_compiled()
+def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw, axes):
+    """Variance of a body's bend ``log(R_W^T R_B)`` per unit point variance along each of the
+    torso's own ``axes`` (rows, template coordinates): the diagonal of B C B^T, C = Jb^-1 +
+    Jw^-1 - Jb^-1 X Jw^-1 - (Jb^-1 X Jw^-1)^T with the inertias J of the two fits and X = sum
+    over their shared points of (r_b . r_w) I - r_w r_b^T (the linearised Kabsch fits,
+    docs/mapping.md). Axes of the body, not of the template's coordinates (the camera's at the
+    first frame), keep the shrinkage independent of where the sensor stands."""
+    x0 = x1 = x2 = x3 = x4 = x5 = x6 = x7 = x8 = 0.0
+    for a in range(kb):
+        wa = in_whole[a]
+        if use_b & (1 << a) and use_w & (1 << wa):
+            rb = _sub(_row(Tb, a), cTb)
+            rw = _sub(_row(Tw, wa), cTw)
+            d = _dot(rb, rw)
+            x0 += d - rw[0] * rb[0]
+            x1 -= rw[0] * rb[1]
+            x2 -= rw[0] * rb[2]
+            x3 -= rw[1] * rb[0]
+            x4 += d - rw[1] * rb[1]
+            x5 -= rw[1] * rb[2]
+            x6 -= rw[2] * rb[0]
+            x7 -= rw[2] * rb[1]
+            x8 += d - rw[2] * rb[2]
+    M = _mat3(_mat3(iJb, (x0, x1, x2, x3, x4, x5, x6, x7, x8)), iJw)
+    C = (iJb[0] + iJw[0] - 2.0 * M[0], iJb[1] + iJw[1] - M[1] - M[3],
+         iJb[2] + iJw[2] - M[2] - M[6], iJb[3] + iJw[3] - M[3] - M[1],
+         iJb[4] + iJw[4] - 2.0 * M[4], iJb[5] + iJw[5] - M[5] - M[7],
+         iJb[6] + iJw[6] - M[6] - M[2], iJb[7] + iJw[7] - M[7] - M[5],
+         iJb[8] + iJw[8] - 2.0 * M[8])
+    # Per axis of the torso's own frame B (rows): diag(B C B^T).
+    out = [0.0, 0.0, 0.0]
+    for i in range(3):
+        b = axes[i]
+        cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
+              C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
+        out[i] = _dot(b, cb)
+    return (out[0], out[1], out[2])
+
+
+@_compiled(inline="always")
+def _body_axes(Tw):
+    """The whole torso template's own frame, as rows in template coordinates: forward x =
+    lateral x up, lateral (ShoulderRight -> ShoulderLeft) made normal to up, up
+    (SpineBase -> SpineShoulder)."""
+    up = _sub(_row(Tw, 1), _row(Tw, 0))
+    up = _mul(up, 1.0 / _norm(up))
+    x = _cross(_sub(_row(Tw, 2), _row(Tw, 3)), up)
+    x = _mul(x, 1.0 / _norm(x))
+    return (x, _cross(up, x), up)
+
+
+@_compiled()
+def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2, axes):
+    """The body's rotation with its bend relative to the whole torso shrunk towards the bend's
+    running mean: per axis by S / (S + C), C the bend's noise variance (``noise`` times the
+    point variance ``sigma2``) and S = max(running variance - C, 0) the variance of the real
+    bend (an empirical-Bayes estimate: where the measured bend varies no more than noise does,
+    the whole torso's long baselines decide). Updates the running mean and variance in
+    ``stats`` (6) with weight ``alpha``; returns the rotation (row-major 9-tuple)."""
+    R_wt = (R_w[0], R_w[3], R_w[6], R_w[1], R_w[4], R_w[7], R_w[2], R_w[5], R_w[8])
+    bend_t = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
+                                        R_b[7], R_b[8])))
+    bend = (_dot(axes[0], bend_t), _dot(axes[1], bend_t), _dot(axes[2], bend_t))
+    shrunk = [0.0, 0.0, 0.0]
+    full = True
+    for i in range(3):
+        d = bend[i] - stats[i]
+        stats[i] += alpha * d
+        stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
+        c = noise[i] * sigma2
+        s = max(stats[3 + i] - c, 0.0)
+        w = s / (s + c) if c > 0.0 else 1.0
+        if w < 1.0:
+            full = False
+        shrunk[i] = stats[i] + w * (bend[i] - stats[i])
+    if full:
+        return (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6], R_b[7], R_b[8])
+    back = _add(_add(_mul(axes[0], shrunk[0]), _mul(axes[1], shrunk[1])),
+                _mul(axes[2], shrunk[2]))
+    return _mat3((R_w[0], R_w[1], R_w[2], R_w[3], R_w[4], R_w[5], R_w[6], R_w[7], R_w[8]),
+                 _exp_rotation(back))
+
+
+@_compiled(inline="always")
+def _put_fitted(q, body, T, cP, cT, R):
+    for a in range(len(body)):
+        f = _add(cP, _rotate(R, _sub(_row(T, a), cT)))
+        q[body[a], 0], q[body[a], 1], q[body[a], 2] = f
+
+
 # --------------------------------------------------------------------------------------------
 # One frame
 
 @_compiled()
-def _torso_points(p, t, params, state):
-    """``(25, 3)``: the points the torso frames are built from (the template's fitted torso
-    points where it runs, the measured ones elsewhere)."""
-    if params[P_TEMPLATE] == 0.0:
+def _torso_points(p, t, params, state, variant, q):
+    """The points the torso frames are built from, into ``q (25, 3)``: the segmented torso's
+    fitted torso points where the template runs, the measured points elsewhere. Returns
+    ``q`` or ``p`` (no template)."""
+    if params[P_TEMPLATE] == 0.0 or variant != SEGMENTED:
         return p
-    q = p.copy()
+    for j in range(p.shape[0]):
+        q[j, 0], q[j, 1], q[j, 2] = p[j, 0], p[j, 1], p[j, 2]
     tau, outlier = params[P_TAU], params[P_OUTLIER]
-    upper = np.empty((len(UPPER_BODY), 3))
-    lower = np.empty((len(LOWER_BODY), 3))
-    _template_step(p, UPPER_BODY, t, tau, outlier, state[S_UPPER:S_LOWER], upper)
-    _template_step(p, LOWER_BODY, t, tau, outlier, state[S_LOWER:STATE_SIZE], lower)
-    for a in range(len(UPPER_BODY)):
-        for i in range(3):
-            q[UPPER_BODY[a], i] = upper[a, i]
-    for a in range(len(LOWER_BODY)):
-        for i in range(3):
-            q[LOWER_BODY[a], i] = lower[a, i]
-    for i in range(3):             # SpineMid belongs to both bodies: the mean of the two fits
-        u, w = upper[0, i], lower[1, i]
-        q[SPINE_MID, i] = 0.5 * (u + w) if math.isfinite(u) and math.isfinite(w) else (
-            u if math.isfinite(u) else w)
+    su, sl, sw = state[S_UPPER:S_LOWER], state[S_LOWER:S_WHOLE], state[S_WHOLE:S_BEND]
+    ku, kl, kw = len(UPPER_BODY), len(LOWER_BODY), len(WHOLE_BODY)
+    Tu, Tl = su[12:12 + 3 * ku].reshape(ku, 3), sl[12:12 + 3 * kl].reshape(kl, 3)
+    Tw = sw[12:12 + 3 * kw].reshape(kw, 3)
+    ok_u, use_u, cPu, cTu, ss_u = _template_fit(p, UPPER_BODY, outlier, su)
+    ok_l, use_l, cPl, cTl, ss_l = _template_fit(p, LOWER_BODY, outlier, sl)
+    Ru = (su[3], su[4], su[5], su[6], su[7], su[8], su[9], su[10], su[11])
+    Rl = (sl[3], sl[4], sl[5], sl[6], sl[7], sl[8], sl[9], sl[10], sl[11])
+    if params[P_SHRINK] != 0.0 and ok_u and ok_l:
+        ok_w, use_w, cPw, cTw, ss_w = _template_fit(p, WHOLE_BODY, outlier, sw)
+        bend = state[S_BEND:STATE_SIZE]
+        if ok_w:
+            # The points' variance from the two bodies' residuals (12 parameters fitted).
+            n_u, n_l = 0, 0
+            for a in range(ku):
+                n_u += (use_u >> a) & 1
+            for a in range(kl):
+                n_l += (use_l >> a) & 1
+            dof = 3 * (n_u + n_l) - 12
+            dt = max(t - bend[1], 0.0)
+            bend[0] += 1.0
+            bend[1] = t
+            alpha = max(dt / (tau + dt), 1.0 / bend[0])
+            if dof > 0:
+                bend[2] += alpha * ((ss_u + ss_l) / dof - bend[2])
+            sigma2 = bend[2]
+            if sigma2 > SHRINK_MIN_VARIANCE_M2:
+                iJw = _inverse_sym(_inertia(Tw, kw, use_w, cTw))
+                Rw = (sw[3], sw[4], sw[5], sw[6], sw[7], sw[8], sw[9], sw[10], sw[11])
+                axes = _body_axes(Tw)
+                noise_u = _bend_noise(Tu, ku, use_u, cTu, Tw, use_w, cTw, UPPER_IN_WHOLE,
+                                      _inverse_sym(_inertia(Tu, ku, use_u, cTu)), iJw, axes)
+                noise_l = _bend_noise(Tl, kl, use_l, cTl, Tw, use_w, cTw, LOWER_IN_WHOLE,
+                                      _inverse_sym(_inertia(Tl, kl, use_l, cTl)), iJw, axes)
+                Ru = _shrunk_rotation(Rw, Ru, noise_u, bend[3:9], alpha, sigma2, axes)
+                Rl = _shrunk_rotation(Rw, Rl, noise_l, bend[9:15], alpha, sigma2, axes)
+        _template_update(p, WHOLE_BODY, t, tau, sw, ok_w, use_w, cPw)
+    elif params[P_SHRINK] != 0.0:     # the whole torso's shape keeps up all the same
+        ok_w, use_w, cPw, cTw, ss_w = _template_fit(p, WHOLE_BODY, outlier, sw)
+        _template_update(p, WHOLE_BODY, t, tau, sw, ok_w, use_w, cPw)
+    # SpineMid belongs to both bodies: the mean of the two fits (or of a fit and the
+    # measured point where only one body is fitted).
+    u = _add(cPu, _rotate(Ru, _sub(_row(Tu, 0), cTu))) if ok_u else _v(p, SPINE_MID)
+    w = _add(cPl, _rotate(Rl, _sub(_row(Tl, 1), cTl))) if ok_l else _v(p, SPINE_MID)
+    if ok_u:
+        _put_fitted(q, UPPER_BODY, Tu, cPu, cTu, Ru)
+    if ok_l:
+        _put_fitted(q, LOWER_BODY, Tl, cPl, cTl, Rl)
+    for i in range(3):
+        q[SPINE_MID, i] = 0.5 * (u[i] + w[i]) if math.isfinite(u[i]) and math.isfinite(w[i]) \
+            else (u[i] if math.isfinite(u[i]) else w[i])
+    _template_update(p, UPPER_BODY, t, tau, su, ok_u, use_u, cPu)
+    _template_update(p, LOWER_BODY, t, tau, sl, ok_l, use_l, cPl)
     return q
+
+
+#: The limb chains of the limb fit: root (a torso point), middle, end (Kinect joints).
+LIMB_CHAINS = np.array([[SHOULDER[0], ELBOW[0], WRIST[0]], [SHOULDER[1], ELBOW[1], WRIST[1]],
+                        [HIP[0], KNEE[0], ANKLE[0]], [HIP[1], KNEE[1], ANKLE[1]]])
+#: Newton steps of the limb fit: quadratic from the start (the measured middle point on its
+#: sphere), the fixed point is reached to rounding in three or four.
+LIMB_FIT_STEPS = 4
+#: A Newton step shorter than this (m^2, squared: 10 nm) ends the fit; with quadratic
+#: convergence the next one would be below 1e-14 m.
+LIMB_FIT_STEP_M2 = 1e-16
+#: Bone lengths not confirmed by a plausible frame for this long (s) are measured anew: a leap
+#: lasts a frame or two, a length that stays off is the demonstrator's.
+LIMB_RESTART_S = 0.5
+
+
+@_compiled(inline="always")
+def _on_sphere(centre, point, radius):
+    """The point at ``radius`` from ``centre`` nearest ``point`` (``point`` itself when it is
+    the centre)."""
+    d = _sub(point, centre)
+    length = _norm(d)
+    if not length > 0.0:
+        return point
+    return _add(centre, _mul(d, radius / length))
+
+
+@_compiled()
+def _chain_fit(root, mid, end, a, b):
+    """The middle point ``m`` at ``a`` from ``root`` minimising ``|m - mid|^2 +
+    (|end - m| - b)^2`` (the end point then at ``b`` from ``m``, nearest ``end``): Newton's
+    method on the sphere, in two tangent coordinates, from the measured middle point on the
+    sphere (a fixed-point step where the Hessian is not positive definite)."""
+    m = _on_sphere(root, mid, a)
+    for _ in range(LIMB_FIT_STEPS):
+        n = _mul(_sub(m, root), 1.0 / a)
+        dv = _sub(end, m)
+        r = _norm(dv)
+        if not r > 0.0:
+            break
+        u = _mul(dv, 1.0 / r)
+        g = _sub(_mul(_sub(m, mid), 2.0), _mul(u, 2.0 * (r - b)))
+        k = (r - b) / r
+        helper = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
+        t1 = _cross(n, helper)
+        t1 = _mul(t1, 1.0 / _norm(t1))
+        t2 = _cross(n, t1)
+        # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term.
+        curvature = _dot(g, n) / a
+        u1, u2 = _dot(u, t1), _dot(u, t2)
+        h11 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u1 * u1 - curvature
+        h22 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u2 * u2 - curvature
+        h12 = 2.0 * (1.0 - k) * u1 * u2
+        g1, g2 = _dot(g, t1), _dot(g, t2)
+        det = h11 * h22 - h12 * h12
+        if det > 0.0 and h11 > 0.0:
+            x1 = -(h22 * g1 - h12 * g2) / det
+            x2 = -(h11 * g2 - h12 * g1) / det
+            m = _on_sphere(root, _add(m, _add(_mul(t1, x1), _mul(t2, x2))), a)
+            if x1 * x1 + x2 * x2 < LIMB_FIT_STEP_M2:   # converged: the next step is rounding
+                break
+        else:
+            m = _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a)
+    return m
+
+
+@_compiled()
+def _leg_plane(hip, knee, ankle, x):
+    """Knee and ankle projected onto the least-squares plane through the hip that contains the
+    lower torso's forward axis ``x``: with HipYawPitch held (GA-LVVJ's legs) thigh and tibia
+    are ``R_x(HipRoll)`` of vectors in the torso's x-z plane, so that plane holds both, and its
+    roll is decided by the ankle's long lever as well as the knee's. Unchanged where ``x`` is
+    undefined or the leg lies along it."""
+    if not _finite3(x):
+        return knee, ankle
+    rk, ra = _sub(knee, hip), _sub(ankle, hip)
+    kp = _sub(rk, _mul(x, _dot(x, rk)))
+    ap = _sub(ra, _mul(x, _dot(x, ra)))
+    # The plane's normal n (perpendicular to x) minimises (n . kp)^2 + (n . ap)^2: the
+    # eigenvector of the smaller eigenvalue of kp kp^T + ap ap^T in the plane normal to x.
+    e1 = ap if _norm(ap) > _norm(kp) else kp
+    length = _norm(e1)
+    if not length > 1e-9:
+        return knee, ankle
+    e1 = _mul(e1, 1.0 / length)
+    e2 = _cross(x, e1)
+    k1, k2, a1, a2 = _dot(kp, e1), _dot(kp, e2), _dot(ap, e1), _dot(ap, e2)
+    sxx, syy, sxy = k1 * k1 + a1 * a1, k2 * k2 + a2 * a2, k1 * k2 + a1 * a2
+    # The in-plane direction (of the larger eigenvalue) at angle phi from e1.
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    n = _add(_mul(e1, -math.sin(phi)), _mul(e2, math.cos(phi)))
+    return _sub(knee, _mul(n, _dot(n, rk))), _sub(ankle, _mul(n, _dot(n, ra)))
+
+
+@_compiled()
+def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
+    """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
+    each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
+    where the limb fit runs (``P_LIMB``, segmented torso).
+
+    A bone is rigid, so a measured bone length that differs from its running mean is error:
+    the middle and end points are moved to the nearest points (least squares over both) at
+    which the bones have their running lengths, the root fixed (the torso template's point with
+    ``P_LIMB_ANCHOR``; :func:`_chain_fit`). A middle or end point whose bone changed by more
+    than ``P_LIMB_OUTLIER`` since the last plausible frame is a leaping error (a bone keeps its
+    length, and Kinect's slow, pose-dependent errors change it gradually): it is left out (NaN,
+    the angles it decides keep their values) and its bone's mean is not updated; lengths
+    unconfirmed for :data:`LIMB_RESTART_S` start again from the frame. The running lengths
+    average over ``P_LIMB_TAU`` (an arithmetic mean at first), so an ideal skeleton, whose
+    bones never change, is left exactly where it is. Returns ``out``
+    or ``p`` (no limb fit).
+    """
+    if params[P_LIMB] == 0.0 or variant != SEGMENTED:
+        return p
+    for j in range(p.shape[0]):
+        out[j, 0], out[j, 1], out[j, 2] = p[j, 0], p[j, 1], p[j, 2]
+    tau, outlier = params[P_LIMB_TAU], params[P_LIMB_OUTLIER]
+    anchored = params[P_LIMB_ANCHOR] != 0.0
+    for c in range(4):
+        root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
+        st = state[S_LIMB + LIMB_STATE * c:S_LIMB + LIMB_STATE * (c + 1)]
+        root = _v(q, root_j) if anchored and _finite3(_v(q, root_j)) else _v(p, root_j)
+        mid, end = _v(p, mid_j), _v(p, end_j)
+        if anchored:
+            out[root_j, 0], out[root_j, 1], out[root_j, 2] = root
+        have_mid = _finite3(root) and _finite3(mid)
+        have_end = _finite3(end) and _finite3(mid)
+        len1 = _norm(_sub(mid, root)) if have_mid else NAN
+        len2 = _norm(_sub(end, mid)) if have_end else NAN
+        # Lengths not confirmed for a while (a new demonstrator, a long gap) are measured anew.
+        seen = st[0] > 0.0 and t - st[1] <= LIMB_RESTART_S
+        # A leap: the bone's length off both its running mean and its last plausible value
+        # (a length that drifts away stays near its last value and is the demonstrator's).
+        mid_ok = have_mid and (not seen or abs(len1 - st[4]) <= outlier
+                               or abs(len1 - st[2]) <= outlier)
+        # A leaping middle point also stretches the second bone: judge the end only with it.
+        end_ok = have_end and mid_ok and (not seen or abs(len2 - st[5]) <= outlier
+                                          or abs(len2 - st[3]) <= outlier)
+        if have_mid and not mid_ok:
+            out[mid_j, 0] = out[mid_j, 1] = out[mid_j, 2] = NAN
+        if have_end and not end_ok and mid_ok:
+            out[end_j, 0] = out[end_j, 1] = out[end_j, 2] = NAN
+        if not (mid_ok and end_ok):
+            continue
+        # Both bones measured and plausible: the running lengths, then the fit.
+        st[4], st[5] = len1, len2
+        if not seen:
+            st[0], st[1], st[2], st[3] = 1.0, t, len1, len2
+        else:
+            dt = max(t - st[1], 0.0)
+            st[0] += 1.0
+            st[1] = t
+            beta = max(dt / (tau + dt), 1.0 / st[0])
+            st[2] += beta * (len1 - st[2])
+            st[3] += beta * (len2 - st[3])
+        if c >= 2 and params[P_LEG_PLANE] != 0.0:
+            mid, end = _leg_plane(root, mid, end, x_left if c == 2 else x_right)
+        m = _chain_fit(root, mid, end, st[2], st[3])
+        e = _on_sphere(m, end, st[3])
+        out[mid_j, 0], out[mid_j, 1], out[mid_j, 2] = m
+        out[end_j, 0], out[end_j, 1], out[end_j, 2] = e
+    return out
+
+
+@_compiled()
+def step_points(p, t, variant, params, state, scratch):
+    """The points and torso frames of one frame's step: ``(pl, lu, ru, ll, rl, head)``, the
+    points the limb vectors are read from (:func:`_limb_points`) and the five torso frames
+    (:func:`_segment_frames`) built from the torso template's points (:func:`_torso_points`);
+    ``scratch (50, 3)`` holds the points where they are not ``p`` itself."""
+    q = _torso_points(p, t, params, state, variant, scratch[:N_POINTS])
+    lu, ru, ll, rl, head = _segment_frames(q, variant, params[P_DEGENERATE], state)
+    pl = _limb_points(p, q, t, variant, params, state, scratch[N_POINTS:], ll[0], rl[0])
+    return pl, lu, ru, ll, rl, head
+
+
+@_compiled()
+def usable_points(points, joint_state, hold_inferred, out):
+    """``points`` with the points the Kinect did not track (and, with ``hold_inferred``, those
+    it only inferred) set to NaN, into ``out``; ``points`` itself without ``joint_state``."""
+    if joint_state is None:
+        return points
+    lowest = 2 if hold_inferred else 1
+    for j in range(points.shape[0]):
+        usable = joint_state[j] >= lowest
+        for i in range(3):
+            out[j, i] = points[j, i] if usable else NAN
+    return out
 
 
 @_compiled()
@@ -531,7 +964,7 @@ def _side(p, side, upper, lower, params, state, angles, weights, frames_out):
 
 
 @_compiled()
-def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
+def galvvj_step(p, t, variant, params, state, angles, weights, frames_out, scratch):
     """GA-LVVJ of one frame.
 
     Args:
@@ -542,13 +975,14 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
         state: :data:`STATE_SIZE` floats carried from frame to frame (:func:`initial_state`).
         angles, weights: ``(25,)`` out, canonical order (constant joints 0 with weight 1).
         frames_out: ``(9, 3, 3)`` out, the frames of ``mapping._FRAME_KEYS`` (columns = axes).
+        scratch: ``(50, 3)`` floats the step may overwrite (the torso template's points, then
+            the limb fit's).
     """
     for i in range(N_CANONICAL):
         angles[i] = 0.0
         weights[i] = 1.0
-    q = _torso_points(p, t, params, state)
+    p, lu, ru, ll, rl, head = step_points(p, t, variant, params, state, scratch)
     ds = params[P_DEGENERATE]
-    lu, ru, ll, rl, head = _segment_frames(q, variant, ds, state)
     _write_frame(frames_out, _LEFT_UPPER, lu)
     _write_frame(frames_out, _RIGHT_UPPER, ru)
     _write_frame(frames_out, _LEFT_LOWER, ll)
@@ -573,14 +1007,15 @@ def galvvj_step(p, t, variant, params, state, angles, weights, frames_out):
 def galvvj_batch(points, times, variant, params, state, angles, weights, frames_out):
     """:func:`galvvj_step` over ``points (n, 25, 3)``, into ``(n, 25)``, ``(n, 25)``,
     ``(n, 9, 3, 3)``; ``state`` is carried in and left at the last frame."""
+    scratch = np.empty((2 * points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
-                    frames_out[k])
+                    frames_out[k], scratch)
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the step, outside any timed region."""
-    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06])
+    params = np.array([1e-3, 0.05, 0.2, 0.2, 1.0, 3.0, 0.06, 1.0, 1.0, 10.0, 0.1, 1.0, 1.0])
     points = np.zeros((2, 25, 3))
     points[:, :, 1] = np.arange(25)[None] * 0.01
     for variant in (SEGMENTED, SINGLE, WORLD):
@@ -650,9 +1085,9 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
             else:
                 held_out[_HEAD_YAW + k] = True
             angles[_HEAD_YAW + k] = tstate[T_FACE + k]
-    # Which links turned fast since they were last seen.
     n_links = len(link_a)
-    fast = np.zeros(n_links, dtype=np.bool_)
+    # Which links turned fast, as bits (a frame allocates nothing); more than 64 links: none.
+    fast = 0
     for li in range(n_links):
         v = _sub(_v(p, link_b[li]), _v(p, link_a[li]))
         length = _norm(v)
@@ -662,7 +1097,8 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         base = T_LINKS + 4 * li
         if tstate[base + 3] != 0.0:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            fast[li] = math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad
+            if li < 64 and math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad:
+                fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
     for c in range(len(canon)):
@@ -670,7 +1106,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         allow = first or kind[c] == KIND_HAND
         if not allow and not (kind[c] == KIND_HEAD and use_face):
             for li in joint_links[j]:
-                if li >= 0 and fast[li]:
+                if li >= 0 and li < 64 and (fast >> li) & 1:
                     allow = True
         h, target, limited = next_target(sign[c] * angles[j] + offset[c], previous_targets[c],
                                          lower[c], upper[c], periodic[c], allow, max_jump)
@@ -683,9 +1119,10 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
               offset, lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
               turn_rad, tstate, angles, weights, frames_out, human, target, limited, held):
     """:func:`galvvj_step` and :func:`targets_step` over every frame (``map_session``)."""
+    scratch = np.empty((2 * points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
-                    frames_out[k])
+                    frames_out[k], scratch)
         targets_step(angles[k], points[k], face[k], hands[k], use_face, canon, sign, offset,
                      lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
                      turn_rad, tstate, human[k], target[k], limited[k], held[k])
@@ -693,27 +1130,39 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
 
 # --------------------------------------------------------------------------------------------
 # One frame for a per-frame caller: everything in two flat buffers, so that a call from Python
-# checks few arguments (numba's dispatch costs about a microsecond per handful of them)
+# checks few arguments (numba's dispatch costs a few hundred nanoseconds per argument, and
+# boxing a returned array a microsecond: the targets go into the caller's array instead)
+
+#: ``ints`` header of :func:`pack_frame_context`, by position.
+_I_VARIANT, _I_COLUMNS, _I_LINKS, _I_WIDTH, _I_HOLD_INFERRED = range(5)
+_I_HEADER = 5
+
 
 def pack_frame_context(variant, params, state, canon, sign, offset, lower, upper, kind,
-                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate):
+                       periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
+                       hold_inferred=False):
     """``(floats, ints)``: the arguments of :func:`galvvj_step` and :func:`targets_step` that
-    stay from frame to frame, in the layout :func:`frame_step` reads."""
+    stay from frame to frame, their state and every scratch array of a step, in the layout
+    :func:`frame_step` reads. ``hold_inferred``: inferred points are not used (the "hold"
+    policy)."""
     columns, n_links, width = len(canon), len(link_a), joint_links.shape[1]
-    ints = np.concatenate([[variant, columns, n_links, width], canon, kind, periodic, link_a,
-                           link_b, joint_links.ravel()]).astype(np.int64)
-    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + 2 * columns + N_CANONICAL)
+    flags = np.zeros(columns + N_CANONICAL)             # limited, held (as 0/1)
+    ints = np.concatenate([[variant, columns, n_links, width, int(hold_inferred)], canon, kind,
+                           periodic, link_a, link_b, joint_links.ravel(), flags]).astype(np.int64)
+    scratch = np.zeros(2 * N_CANONICAL + 9 * N_FRAMES + columns + 3 * 3 * N_POINTS)
     floats = np.concatenate([params, [max_jump, turn_rad], sign, offset, lower, upper, state,
                              tstate, scratch]).astype(np.float64)
     return floats, ints
 
 
-@_compiled()
-def frame_step(points, t, face, hands, use_face, floats, ints, out):
-    """:func:`galvvj_step` and :func:`targets_step` of one frame, their fixed arguments and
-    state in the buffers of :func:`pack_frame_context`; the targets into ``out``."""
-    variant, columns, n_links, width = ints[0], ints[1], ints[2], ints[3]
-    o = 4
+@_compiled(inline="always")
+def unpack_context(floats, ints, n_slots):
+    """Views of the fixed arguments in a per-frame context (:func:`pack_frame_context`, or
+    ``limb_kernels.pack_robot_context`` with ``n_slots`` angle slots): the targets' columns,
+    links and flags, the parameters and the columns' conversion and limits, and the offset in
+    ``floats`` where the caller's own part (state, scratch) begins."""
+    columns, n_links, width = ints[_I_COLUMNS], ints[_I_LINKS], ints[_I_WIDTH]
+    o = _I_HEADER
     canon = ints[o:o + columns]
     kind = ints[o + columns:o + 2 * columns]
     periodic = ints[o + 2 * columns:o + 3 * columns] != 0
@@ -721,7 +1170,10 @@ def frame_step(points, t, face, hands, use_face, floats, ints, out):
     link_a = ints[o:o + n_links]
     link_b = ints[o + n_links:o + 2 * n_links]
     o += 2 * n_links
-    joint_links = ints[o:o + N_CANONICAL * width].reshape(N_CANONICAL, width)
+    joint_links = ints[o:o + n_slots * width].reshape(n_slots, width)
+    o += n_slots * width
+    limited = ints[o:o + columns]
+    held = ints[o + columns:o + columns + N_CANONICAL]
     params = floats[0:N_PARAMS]
     max_jump, turn_rad = floats[N_PARAMS], floats[N_PARAMS + 1]
     o = N_PARAMS + 2
@@ -729,7 +1181,30 @@ def frame_step(points, t, face, hands, use_face, floats, ints, out):
     offset = floats[o + columns:o + 2 * columns]
     lower = floats[o + 2 * columns:o + 3 * columns]
     upper = floats[o + 3 * columns:o + 4 * columns]
-    o += 4 * columns
+    return (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params,
+            max_jump, turn_rad, sign, offset, lower, upper, o + 4 * columns)
+
+
+_NO_FACE = np.full(3, np.nan)
+_UNKNOWN_HANDS = np.zeros(2, dtype=np.int8)
+
+
+@_compiled()
+def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
+    """:func:`galvvj_step` and :func:`targets_step` of one frame, their fixed arguments and
+    state in the buffers of :func:`pack_frame_context`; the targets into ``out``.
+
+    ``joint_state`` (Kinect tracking states, 2 tracked, 1 inferred), ``hand_state`` (left,
+    right) and ``face`` (pitch, yaw, roll) may each be None: every finite point tracked, both
+    hands unknown, no face angles. Returns False (and computes nothing) where ``points`` is
+    not ``(25, 3)`` or ``out`` has not one value per target.
+    """
+    variant, columns, n_links = ints[_I_VARIANT], ints[_I_COLUMNS], ints[_I_LINKS]
+    if (points.shape[0] != N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
+            or (joint_state is not None and joint_state.shape[0] != N_POINTS)):
+        return False
+    (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
+     turn_rad, sign, offset, lower, upper, o) = unpack_context(floats, ints, N_CANONICAL)
     state = floats[o:o + STATE_SIZE]
     o += STATE_SIZE
     t_size = T_LINKS + 4 * n_links + columns
@@ -741,10 +1216,34 @@ def frame_step(points, t, face, hands, use_face, floats, ints, out):
     frames = floats[o:o + 9 * N_FRAMES].reshape(N_FRAMES, 3, 3)
     o += 9 * N_FRAMES
     human = floats[o:o + columns]
-    limited = np.zeros(columns, dtype=np.bool_)
-    held = np.zeros(N_CANONICAL, dtype=np.bool_)
-    galvvj_step(points, t, variant, params, state, angles, weights, frames)
-    targets_step(angles, points, face, hands, use_face, canon, sign, offset, lower, upper, kind,
-                 periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human, out,
-                 limited, held)
-    return out
+    o += columns
+    scratch = floats[o:o + 6 * N_POINTS].reshape(2 * N_POINTS, 3)
+    o += 6 * N_POINTS
+    # Untracked points (and inferred ones under the "hold" policy) are not used.
+    p = usable_points(points, joint_state, ints[_I_HOLD_INFERRED] != 0,
+                      floats[o:o + 3 * N_POINTS].reshape(N_POINTS, 3))
+    galvvj_step(p, t, variant, params, state, angles, weights, frames, scratch)
+    frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human, out,
+                  limited, held)
+    return True
+
+
+@_compiled()
+def frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
+                  out, limited, held):
+    """:func:`targets_step` of a per-frame caller, whose ``face`` and ``hand_state`` may be
+    None (no face angles: the head from the points; both hands unknown)."""
+    if face is None:
+        face_values, use_face = _NO_FACE, False
+    else:
+        face_values, use_face = face, True
+    if hand_state is None:
+        targets_step(angles, p, face_values, _UNKNOWN_HANDS, use_face, canon, sign, offset,
+                     lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
+                     turn_rad, tstate, human, out, limited, held)
+    else:
+        targets_step(angles, p, face_values, hand_state, use_face, canon, sign, offset, lower,
+                     upper, kind, periodic, link_a, link_b, joint_links, max_jump, turn_rad,
+                     tstate, human, out, limited, held)
