@@ -53,7 +53,7 @@ import pandas as pd
 
 from . import __version__, compare, pipeline
 from .atomic import check_output_dir, write_atomic, write_text_atomic
-from .compare import _fmt, _markdown_table
+from .compare import _fmt, _markdown_table, _versions_sentence
 from .config import Config, load_config
 from .errors import ImitateEvalError
 from .session import SESSION_SUFFIXES
@@ -1021,15 +1021,13 @@ def batch_markdown(table: pd.DataFrame, *, settings: BatchSettings, key: str,
                    figures: Sequence[str] = tuple(FIGURES)) -> str:
     """The deterministic ``batch.md``: settings, overview, distributions, Table 1 across the
     collection, groups, failures, figures (no timings: they stay in sessions.parquet)."""
-    env = pipeline.versions()
     n_sessions = int(table["session"].nunique()) if len(table) else 0
     variants = list(dict.fromkeys(table["variant"])) if len(table) else list(settings.variants)
     lines = [
         "# Batch evaluation",
         "",
         f"Robot `{settings.robot}`; variants {', '.join(f'`{v}`' for v in variants)}; "
-        f"{n_sessions} session(s); settings hash `{key}`. Versions: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(env.items())) + ".",
+        f"{n_sessions} session(s); settings hash `{key}`. {_versions_sentence()}",
         "",
         "Similarities are the paper's WBF and LLF indices (1 = identical); errors are in "
         "radians: `joint` is |robot - human| over the mapped joints (Table 1), `truth` the "

@@ -382,17 +382,21 @@ def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> lis
     return lines
 
 
+def _versions_sentence() -> str:
+    """``Versions: clarabel 0.x, numpy 2.x, ....``: what a markdown report was made with."""
+    versions = sorted(pipeline.versions().items())
+    return "Versions: " + ", ".join(f"{k} {v}" for k, v in versions) + "."
+
+
 def comparison_markdown(table: pd.DataFrame, *, robot: str, animations: bool = False) -> str:
     """The deterministic ``comparison.md``: settings, the table, the summary, the plots (and
     links to the animations of the successful rows, with ``animations``)."""
-    env = pipeline.versions()
     variants = ", ".join(f"`{v}`" for v in dict.fromkeys(table["variant"]))
     lines = [
         "# Comparison of mapping variants across demonstrators",
         "",
         f"Robot `{robot}`; variants {variants}; "
-        f"{table['session'].nunique()} session(s). Versions: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(env.items())) + ".",
+        f"{table['session'].nunique()} session(s). {_versions_sentence()}",
         "",
         "Errors are in radians: `truth` is the mean |target - true| over the joints with ground "
         "truth, `joint` the mean and maximum |robot - human| over the mapped joints (human = "
