@@ -500,7 +500,11 @@ def test_warm_starts_and_clarabel_do_not_change_the_simulation(nao, monkeypatch)
     solve = simulate_module.solve_qp
     monkeypatch.setattr(simulate_module, "solve_qp",
                         lambda qp, **kw: solve(qp, **{**kw, "previous": None}))
+    # The compiled double-support tick's own warm start too.
+    cold_ticks = []
+    monkeypatch.setattr(simulate_module, "warm_start_of", lambda *args: cold_ticks.append(1))
     cold = simulate(nao, mapping, plan, CFG, frame_times=t)
+    assert len(cold_ticks) >= 50      # the double-support ticks, from zero multipliers
     monkeypatch.undo()
     monkeypatch.setattr(balance, "DUAL_MAX_SOLVES", 0)
     monkeypatch.setattr(balance, "RESTART_MAX_SOLVES", 0)
@@ -510,6 +514,46 @@ def test_warm_starts_and_clarabel_do_not_change_the_simulation(nao, monkeypatch)
         assert list(fast.mode) == list(other.mode)
         assert np.abs(fast.q - other.q).max() < 1e-7
         assert np.abs(fast.com_m - other.com_m).max() < 1e-7
+
+
+def test_the_compiled_double_support_tick_is_the_assembled_one_to_the_last_bit(nao):
+    # Along a run with the legs imitated, then held, and a start without a warm start: at
+    # every double-support tick the compiled tick and the QP assembled part by part
+    # (build_qp, solve_qp, the integration) give the same problem, solution and state, bit
+    # for bit (the same functions in the same order; nothing may reassociate a sum).
+    import imitate_eval.simulate as simulate_module
+
+    n = int(2 * FPS)
+    t = _times(n)
+    rng = np.random.default_rng(5)
+    targets = _targets(nao, n, LHipPitch=-0.3 * np.sin(3 * t), LKneePitch=0.4 * np.sin(2 * t),
+                       RShoulderPitch=1.0 + 0.5 * np.sin(4 * t) + rng.normal(0, 0.05, n))
+    prepared = prepare(nao, _mapping(nao, targets), _plan(n, legs=t < 1.0), CFG, frame_times=t)
+    loop, context = prepared.start, prepared.context
+    compared = set()
+    for k, tick in enumerate(prepared.ticks):
+        loop = simulate_module.transition(loop, tick, context)
+        assert isinstance(loop.mode, simulate_module.DoubleSupport)
+        legs = simulate_module.LEGS_IMITATE if tick.legs_free else simulate_module.LEGS_HELD
+        starts = (loop, loop._replace(solution=None)) if k % 7 == 3 else (loop,)
+        for state in starts:
+            compiled = simulate_module.compiled_double_support(state, tick, context, legs)
+            assembled = simulate_module.assembled_balance(state.mode, state, tick, context,
+                                                          legs)
+            assert compiled is not None
+            for a, b in ((compiled.solution.qp, assembled.solution.qp),
+                         (compiled.solution, assembled.solution), (compiled, assembled)):
+                for name, x, y in zip(a._fields, a, b, strict=True):
+                    if isinstance(x, np.ndarray):
+                        assert x.tobytes() == y.tobytes() and x.shape == y.shape, name
+                    elif name not in ("qp", "solution", "layout"):
+                        assert x == y, name
+            assert compiled.solution.qp.layout is assembled.solution.qp.layout
+            compared.add((legs, state.solution is None, compiled.solution.status))
+        loop, _ = simulate_module.step(loop, tick, context)
+    assert {legs for legs, _, _ in compared} == {simulate_module.LEGS_IMITATE,
+                                                 simulate_module.LEGS_HELD}
+    assert {cold for _, cold, _ in compared} == {True, False}
 
 
 @pytest.mark.slow

@@ -363,16 +363,23 @@ def _layouts_of(nv: int, constraints: Sequence) -> dict[tuple, QPLayout]:
     return layouts
 
 
-def build_qp(kinematics: Kinematics, tasks: Sequence, constraints: Sequence) -> BalanceQP:
-    """The QP of ``tasks`` and ``constraints`` (:mod:`imitate_eval.balance_tasks`) at the
-    snapshot ``kinematics``: each part computes its rows, and they are stacked in the order
-    given (equality rows, then the task outputs' definitions; inequality rows; bounds)."""
-    nv = kinematics.jacobians.shape[1]
+def qp_layout(nv: int, tasks: Sequence, constraints: Sequence) -> QPLayout:
+    """The layout of the QP of ``tasks`` and ``constraints`` over ``nv`` velocities (made once
+    per shape, then looked up by the parts' keys)."""
     layouts = _layouts_of(nv, constraints)
     key = tuple([task.key for task in tasks])
     layout = layouts.get(key)
     if layout is None:
         layout = layouts[key] = _layout(nv, tasks, constraints)
+    return layout
+
+
+def build_qp(kinematics: Kinematics, tasks: Sequence, constraints: Sequence) -> BalanceQP:
+    """The QP of ``tasks`` and ``constraints`` (:mod:`imitate_eval.balance_tasks`) at the
+    snapshot ``kinematics``: each part computes its rows, and they are stacked in the order
+    given (equality rows, then the task outputs' definitions; inequality rows; bounds)."""
+    nv = kinematics.jacobians.shape[1]
+    layout = qp_layout(nv, tasks, constraints)
     size = layout.size
     linear = np.zeros(size)
     outputs = []
@@ -600,15 +607,30 @@ def _solve_structured(qp: BalanceQP, lam: np.ndarray, working: np.ndarray,
         z, y, lam_out, working_out)
     if code == qp_kernels.DUAL_FAILED:
         return None
-    return BalanceStep(z[:layout.nv], status or _DUAL_STATUS[code], clarabel_status, qp, z, y,
-                       lam_out[:n_eq + n_working], working_out[:n_working], solves)
+    return structured_step(qp, code, z, y, lam_out, working_out, n_working, solves, status,
+                           clarabel_status)
+
+
+def structured_step(qp: BalanceQP, code: int, z: np.ndarray, y: np.ndarray, lam: np.ndarray,
+                    working: np.ndarray, n_working: int, solves: int, status: str | None = None,
+                    clarabel_status: str = "") -> BalanceStep:
+    """The :class:`BalanceStep` of a certified :func:`~imitate_eval.qp_kernels.dual_solve`
+    answer (its code, outputs and counts; ``status`` by default the path its code names)."""
+    n_eq = qp.eq_rows.shape[0]
+    return BalanceStep(z[:qp.layout.nv], status or _DUAL_STATUS[code], clarabel_status, qp, z,
+                       y, lam[:n_eq + n_working], working[:n_working], solves)
 
 
 def _warm_start(qp: BalanceQP, previous: BalanceStep | None):
     """The previous step's multipliers and working set, where they fit this QP's rows."""
+    return warm_start_of(qp.eq_rows.shape[0], qp.ineq_rows.shape[0], previous)
+
+
+def warm_start_of(n_eq: int, p: int, previous: BalanceStep | None):
+    """The previous step's multipliers and working set, where they fit a QP of ``n_eq``
+    equality and ``p`` inequality rows; None where they do not (or there are none)."""
     if previous is None or previous.multipliers is None:
         return None
-    n_eq, p = qp.eq_rows.shape[0], qp.ineq_rows.shape[0]
     if (previous.qp.ineq_rows.shape[0] != p
             or previous.multipliers.shape[0] != n_eq + previous.working_rows.shape[0]):
         return None

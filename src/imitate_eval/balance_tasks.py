@@ -253,8 +253,8 @@ class JointLimits:
         self.upper_rad = np.asarray(upper_rad, dtype=float)
         self.velocity_limit_rad_s = np.asarray(velocity_limit_rad_s, dtype=float)
         # v <= (upper + tol - q) / dt and -v <= (q - lower + tol) / dt, each within +-v_max.
-        self._upper_over_dt = (self.upper_rad + JOINT_LIMIT_TOL_RAD) / self.dt_s
-        self._lower_over_dt = (self.lower_rad - JOINT_LIMIT_TOL_RAD) / self.dt_s
+        self.upper_over_dt = (self.upper_rad + JOINT_LIMIT_TOL_RAD) / self.dt_s
+        self.lower_over_dt = (self.lower_rad - JOINT_LIMIT_TOL_RAD) / self.dt_s
         self.key = (self.form, "joint_limits", len(self.joint_names))
         self._nv = 6 + len(self.joint_names)
 
@@ -273,8 +273,8 @@ class JointLimits:
     def bounds(self, kinematics: Kinematics) -> tuple[np.ndarray, np.ndarray]:
         """``(lower (nv,), upper (nv,))`` rad/s (m/s for the base: +-inf)."""
         lower, upper = np.empty(self._nv), np.empty(self._nv)
-        joint_velocity_bounds(kinematics.q, self.dt_s, self._upper_over_dt,
-                              self._lower_over_dt, self.velocity_limit_rad_s, lower, upper)
+        joint_velocity_bounds(kinematics.q, self.dt_s, self.upper_over_dt,
+                              self.lower_over_dt, self.velocity_limit_rad_s, lower, upper)
         return lower, upper
 
 

@@ -689,6 +689,52 @@ def point_signed_distance(vertices, normals, offsets, x, y):
     return -nearest
 
 
+@njit(cache=True)
+def double_support_tick(values, rates, q, gain, leg_rule, is_leg, leg_hold, is_arm, arm_hold,
+                        joint_weight, jacobians, com, normals, offsets, margin, dt,
+                        upper_over_dt, lower_over_dt, velocity_limit, inverse_weights, eq_rhs,
+                        lam_start, working_start, max_solves, equality_tol, feasibility_tol,
+                        multiplier_tol, chain, linear, lower, upper, ineq_rows, ineq_rhs, z, y,
+                        lam, working, next_q):
+    """One double-support balancer tick, compiled whole (the common tick of a session): the
+    joints' target velocities (:func:`tick_target_velocity`, arms free), the QP that
+    ``balance.build_qp`` assembles from the imitation tasks and the constraints of both soles
+    held (cost ``joint_weight/2 |v_j - target|^2`` plus the base's weight: linear term
+    ``-joint_weight * target`` on the joints, 0 on the base; equality rows: the soles'
+    Jacobians, ``jacobians[:12] v = eq_rhs``; bounds: :func:`joint_velocity_bounds`; inequality
+    rows: :func:`com_polygon_rows`), its first solve as ``balance.solve_qp`` makes it
+    (:func:`dual_solve` from ``lam_start`` and ``working_start``, within ``max_solves``), the
+    integration (:func:`integrate_configuration`) and the tick's two tests: whether the COM's
+    projection is outside the polygon (:func:`least_slack` < 0) and whether v moved a sole chain
+    (``max |v[chain]| dt > 1e-7``). The same functions as the assembled path, in the same order,
+    on the same arrays: the same numbers to the last bit.
+
+    Writes the QP's ``linear``, ``lower``, ``upper`` ``(nv,)``, ``ineq_rows`` ``(p, nv)`` and
+    ``ineq_rhs`` ``(p,)``, the solver's ``z``, ``y``, ``lam`` and ``working`` (as
+    :func:`dual_solve`'s) and the integrated ``next_q`` (arrays the caller makes: numba's own
+    arrays cost microseconds each to hand back to Python). Returns ``(code, n_working, solves,
+    outside, moved_chain)``; ``code`` as :func:`dual_solve`'s (DUAL_FAILED: the caller goes on as
+    ``solve_qp`` does, from a restart; ``next_q`` and ``moved_chain`` are then not set).
+    """
+    target = np.empty(values.shape[0])
+    tick_target_velocity(values, rates, q[7:], gain, leg_rule, False, is_leg, leg_hold, is_arm,
+                         arm_hold, target)
+    linear[:] = 0.0
+    scaled_into(linear, 6, target, -joint_weight)
+    joint_velocity_bounds(q, dt, upper_over_dt, lower_over_dt, velocity_limit, lower, upper)
+    com_polygon_rows(normals, offsets, com, jacobians, margin, dt, ineq_rows, ineq_rhs)
+    outside = least_slack(normals, offsets, com) < 0.0
+    code, n_working, solves = dual_solve(
+        jacobians[:eq_rhs.shape[0]], eq_rhs, ineq_rows, ineq_rhs, inverse_weights, lower, upper,
+        linear, lam_start, working_start, equality_tol, max_solves, feasibility_tol,
+        multiplier_tol, z, y, lam, working)
+    moved_chain = False
+    if code != DUAL_FAILED:
+        integrate_configuration(q, z, dt, next_q)
+        moved_chain = largest_magnitude(z, chain) * dt > 1e-7
+    return code, n_working, solves, outside, moved_chain
+
+
 # ------------------------------------------------------------------------------- warming up
 
 _warm = False
@@ -749,4 +795,11 @@ def warm_up() -> None:
     beyond_limits(zeros(nq), zeros(n), ones(n))
     square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     point_signed_distance(square, square, zeros(4), 0.5, 0.5)
+    double_support_tick(zeros(n), zeros(n), q, 1.0, 0, mask, zeros(n), mask, zeros(n), 1.0,
+                        zeros((15, nv)), zeros(3), square, zeros(4), 0.01, 0.02, zeros(n),
+                        zeros(n), ones(n), readonly(ones(nv)), readonly(zeros(12)), zeros(12),
+                        zeros(0, dtype=np.int64), 1, 1e-9, 1e-10, 1e-9,
+                        zeros(1, dtype=np.intp), zeros(nv), zeros(nv), zeros(nv),
+                        zeros((4, nv)), zeros(4), zeros(nv), zeros(nv), zeros(16),
+                        zeros(4, dtype=np.int64), zeros(nq))
     _warm = True

@@ -62,14 +62,19 @@ from typing import TYPE_CHECKING, ClassVar, NamedTuple, Protocol
 import numpy as np
 import pinocchio
 
+from . import balance
 from .balance import (
     PATHS,
+    BalanceQP,
     BalanceStep,
     SupportPolygon,
     build_qp,
+    qp_layout,
     sole_corners_world,
     solve_qp,
+    structured_step,
     support_polygon,
+    warm_start_of,
 )
 from .balance_tasks import (
     ComVelocityTask,
@@ -83,6 +88,8 @@ from .contacts import ContactProjector, ContactSet, Projection, ProjectionOutcom
 from .errors import SessionInputError
 from .kinematics import SIDES, Kinematics, KinematicsEvaluator
 from .qp_kernels import (
+    DUAL_FAILED,
+    double_support_tick,
     integrate_configuration,
     largest_magnitude,
     least_slack,
@@ -384,6 +391,8 @@ class LoopContext:
     #: Where each sole belongs relative to the other, in the other's frame (the landing).
     home_offset: dict[str, np.ndarray]
     walk_rows: list
+    #: The imitation tasks of double support, for their layout's key (targets not read).
+    double_support_tasks: tuple = ()
 
     def contact_set(self, anchors) -> ContactSet:
         return ContactSet.of(self.robot, self.cfg.support_polygon, anchors)
@@ -407,6 +416,9 @@ class ModeState(Protocol):
     def next(self, loop: LoopState, tick: Tick, context: LoopContext) -> LoopState: ...
 
     def tasks(self, loop: LoopState, tick: Tick, context: LoopContext) -> tuple: ...
+
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced: ...
 
 
 class LoopState(NamedTuple):
@@ -474,9 +486,31 @@ def _with_contacts(loop: LoopState, contacts: ContactSet, context: LoopContext,
 LEGS_IMITATE, LEGS_FOR_TASKS, LEGS_HELD = 0, 1, 2
 
 
+class Balanced(NamedTuple):
+    """One tick's balancer step (a mode's ``balance``): the QP's solution, the configuration
+    its velocity integrates to over one period, whether the COM's projection was outside the
+    support polygon, and whether the velocity moved a sole chain."""
+
+    solution: BalanceStep
+    next_q: np.ndarray
+    outside: bool
+    moved_chain: bool
+
+
+class _AssembledBalance:
+    """A mode whose balancer step is assembled from its parts: the joints' targets and the
+    mode's :meth:`tasks`, the contacts' constraints (:func:`~imitate_eval.balance.build_qp`),
+    then solved (:func:`~imitate_eval.balance.solve_qp`)."""
+
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced:
+        return assembled_balance(self, loop, tick, context, legs)
+
+
 @dataclass(frozen=True)
-class DoubleSupport:
-    """Both soles fixed; the robot imitates (its legs where the plan allows)."""
+class DoubleSupport(_AssembledBalance):
+    """Both soles fixed; the robot imitates (its legs where the plan allows). Its balancer
+    step, the common one, runs as one compiled tick (:func:`compiled_double_support`)."""
 
     name: ClassVar[str] = "double"
     legs: ClassVar[int] = LEGS_IMITATE
@@ -493,9 +527,15 @@ class DoubleSupport:
     def tasks(self, loop: LoopState, tick: Tick, context: LoopContext) -> tuple:
         return ()
 
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced:
+        balanced = compiled_double_support(loop, tick, context, legs)
+        return assembled_balance(self, loop, tick, context, legs) if balanced is None \
+            else balanced
+
 
 @dataclass(frozen=True, eq=False)
-class ShiftingCom:
+class ShiftingCom(_AssembledBalance):
     """Double -> single (paper 4.2): both soles fixed, a COM task moves the COM towards the
     centre of the support foot; the other foot is released once the COM is there, or has
     stopped (joint limits) safely inside the support foot."""
@@ -542,7 +582,7 @@ class ShiftingCom:
 
 
 @dataclass(frozen=True)
-class SingleSupport:
+class SingleSupport(_AssembledBalance):
     """One sole fixed (``side``), the other leg free; the COM stays inside that foot."""
 
     side: str
@@ -560,7 +600,7 @@ class SingleSupport:
         return ()
 
 
-class _Landing:
+class _Landing(_AssembledBalance):
     """Single -> double (paper 4.4), the part both phases share: the swing-sole task and the
     way back to single support when the same foot is asked for again."""
 
@@ -632,7 +672,7 @@ class LoweringSwingFoot(_Landing):
 
 
 @dataclass(frozen=True)
-class Walking:
+class Walking(_AssembledBalance):
     """Double -> walking (paper 4.3): the arms hold the posture they had just before, the legs
     their targets; the planned steps move the whole robot (base and both sole anchors)
     kinematically. A walk asked on one foot starts after the landing and takes every step."""
@@ -698,6 +738,96 @@ class TickOutput(NamedTuple):
     fallbacks: int
 
 
+def _joint_target_velocity(loop: LoopState, tick: Tick, context: LoopContext, legs: int,
+                           arms_held: bool) -> np.ndarray:
+    """``(n_joints,)`` target velocity = d/dt target + gain (target - q), the legs by ``legs``
+    (a ``LEGS_*`` rule) and the arms held with ``arms_held``."""
+    target_velocity = np.empty(context.leg_mask.shape[0])
+    tick_target_velocity(tick.target_rad, tick.target_rate, loop.q[7:],
+                         context.cfg.feedback_gain_per_s, legs, arms_held, context.leg_mask,
+                         loop.leg_hold, context.arm_mask, loop.arm_hold, target_velocity)
+    return target_velocity
+
+
+def assembled_balance(mode: ModeState, loop: LoopState, tick: Tick, context: LoopContext,
+                      legs: int) -> Balanced:
+    """The balancer step of ``mode`` from its parts: its tasks beside the joints' targets, the
+    contacts' constraints, built (:func:`~imitate_eval.balance.build_qp`) and solved
+    (:func:`~imitate_eval.balance.solve_qp`), then integrated over one period."""
+    cfg, kinematics = context.cfg, loop.kinematics
+    target_velocity = _joint_target_velocity(loop, tick, context, legs, mode.arms_held)
+    tasks = imitation_tasks(target_velocity, cfg.base_weight, *mode.tasks(loop, tick, context))
+    qp = build_qp(kinematics, tasks, loop.constraints)
+    polygon = loop.contacts.polygon
+    # Inside iff every half-plane holds (exact; the distance itself is computed at the end).
+    outside = least_slack(polygon.normals, polygon.offsets_m, kinematics.com_m) < 0.0
+    solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+    return _integrated(loop.q, solution, outside, context)
+
+
+def _integrated(q: np.ndarray, solution: BalanceStep, outside: bool, context: LoopContext
+                ) -> Balanced:
+    v, dt = solution.v, context.cfg.dt_s
+    # Sole drift is second order in the chain's motion, ~(|v_chain| dt)^2 * leg length:
+    # below 1e-14 m when |v_chain| dt < 1e-7; then only the kinematics are updated.
+    moved_chain = largest_magnitude(v, context.chain) * dt > 1e-7
+    next_q = np.empty_like(q)
+    integrate_configuration(q, v, dt, next_q)
+    return Balanced(solution, next_q, outside, moved_chain)
+
+
+_NO_WORKING = np.zeros(0, dtype=np.int64)
+
+
+def compiled_double_support(loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                            ) -> Balanced | None:
+    """Double support's balancer step as one compiled tick
+    (:func:`~imitate_eval.qp_kernels.double_support_tick`): the same QP as
+    :func:`assembled_balance` builds from the imitation tasks and both soles' constraints, its
+    first solve, the integration; only a solve that does not settle goes on in Python
+    (:func:`~imitate_eval.balance.solve_qp`, from its restart). None where the constraints are
+    not those the kernel writes (then the step is assembled)."""
+    constraints = loop.constraints
+    if len(loop.contacts.sides) != 2 or len(constraints) != 3:
+        return None
+    contact_rows, limits, com_rows = constraints
+    kinematics = loop.kinematics
+    nv = kinematics.jacobians.shape[1]
+    layout = qp_layout(nv, context.double_support_tasks, constraints)
+    if layout.inverse_weights is None or layout.size != nv:
+        return None
+    cfg = context.cfg
+    eq_rows, eq_rhs = contact_rows.rows(kinematics)
+    polygon = com_rows.polygon
+    p = polygon.offsets_m.shape[0]
+    start = warm_start_of(eq_rhs.shape[0], p, loop.solution)
+    # The budgets and tolerances as solve_qp reads them (at the call).
+    if start is None:
+        lam_start, working_start, budget = np.zeros(eq_rhs.shape[0]), _NO_WORKING, \
+            balance.RESTART_MAX_SOLVES
+    else:
+        (lam_start, working_start), budget = start, balance.DUAL_MAX_SOLVES
+    n_eq = eq_rhs.shape[0]
+    linear, lower, upper, z, y = (np.empty(nv) for _ in range(5))
+    ineq_rows, ineq_rhs = np.empty((p, nv)), np.empty(p)
+    lam, working, next_q = np.empty(n_eq + p), np.empty(p, dtype=np.int64), np.empty_like(loop.q)
+    code, n_working, solves, outside, moved_chain = double_support_tick(
+        tick.target_rad, tick.target_rate, loop.q, cfg.feedback_gain_per_s, legs,
+        context.leg_mask, loop.leg_hold, context.arm_mask, loop.arm_hold,
+        context.double_support_tasks[0].weight, kinematics.jacobians, kinematics.com_m,
+        polygon.normals, polygon.offsets_m, com_rows.margin_m, cfg.dt_s, limits.upper_over_dt,
+        limits.lower_over_dt, limits.velocity_limit_rad_s, layout.inverse_weights, eq_rhs,
+        lam_start, working_start, budget, balance.EQUALITY_TOL, balance.FEASIBILITY_TOL,
+        balance.MULTIPLIER_TOL,
+        context.chain, linear, lower, upper, ineq_rows, ineq_rhs, z, y, lam, working, next_q)
+    qp = BalanceQP(layout, linear, eq_rows, eq_rhs, ineq_rows, ineq_rhs, lower, upper)
+    if code == DUAL_FAILED:
+        solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+        return _integrated(loop.q, solution, outside, context)
+    return Balanced(structured_step(qp, code, z, y, lam, working, n_working, solves), next_q,
+                    outside, moved_chain)
+
+
 def step(loop: LoopState, tick: Tick, context: LoopContext) -> tuple[LoopState, TickOutput]:
     """One balancer tick: the mode transition, the QP of the mode's tasks and the contacts'
     constraints, its solution, the integration, the walk and the contact projection."""
@@ -706,35 +836,19 @@ def step(loop: LoopState, tick: Tick, context: LoopContext) -> tuple[LoopState, 
     mode = loop.mode
     q, kinematics = loop.q, loop.kinematics
 
-    # Targets: target velocity = d/dt target + gain (target - q). The legs do only what the
-    # COM shift or the landing needs, or hold their pose (not imitated, or walking), or follow
-    # the targets (which then become the pose held).
+    # The legs do only what the COM shift or the landing needs, or hold their pose (not
+    # imitated, or walking), or follow the targets (which then become the pose held).
     legs = mode.legs
     if legs == LEGS_IMITATE and not tick.legs_free:
         legs = LEGS_HELD
-    target_velocity = np.empty(context.leg_mask.shape[0])
-    tick_target_velocity(tick.target_rad, tick.target_rate, q[7:], cfg.feedback_gain_per_s,
-                         legs, mode.arms_held, context.leg_mask, loop.leg_hold, context.arm_mask,
-                         loop.arm_hold, target_velocity)
     leg_hold = tick.target_rad if legs == LEGS_IMITATE else loop.leg_hold
-
-    tasks = imitation_tasks(target_velocity, cfg.base_weight, *mode.tasks(loop, tick, context))
-    qp = build_qp(kinematics, tasks, loop.constraints)
-    polygon = loop.contacts.polygon
-    # Inside iff every half-plane holds (exact; the distance itself is computed at the end).
-    outside = least_slack(polygon.normals, polygon.offsets_m, kinematics.com_m) < 0.0
-    solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+    solution, next_q, outside, moved_chain = mode.balance(loop, tick, context, legs)
     fallbacks = loop.fallbacks
     if solution.clarabel_status and solution.clarabel_status != "Solved":
         fallbacks |= Fallback.CLARABEL_NOT_SOLVED
     v = solution.v
-    # Sole drift is second order in the chain's motion, ~(|v_chain| dt)^2 * leg length:
-    # below 1e-14 m when |v_chain| dt < 1e-7; then only the kinematics are updated.
-    moved_chain = largest_magnitude(v, context.chain) * cfg.dt_s > 1e-7
 
-    # Integrate, walk, hold the soles.
-    next_q = np.empty_like(q)
-    integrate_configuration(q, v, cfg.dt_s, next_q)
+    # Walk, hold the soles.
     contacts, constraints, walk, ground = loop.contacts, loop.constraints, loop.walk, loop.ground
     if isinstance(mode, Walking):       # the walk's ground motion
         walk, ground, moves = walk_advance(walk, context.walk_rows, tick.time_s, cfg.dt_s,
@@ -1106,7 +1220,8 @@ def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan | None,
         robot=robot, cfg=cfg, evaluator=evaluator, projector=projector,
         joint_limits=JointLimits.of(robot, cfg.dt_s),
         leg_mask=legs, arm_mask=arms, chain=np.flatnonzero(chain), home_offset=home_offset,
-        walk_rows=_walk_rows(None if plan is None else plan.steps))
+        walk_rows=_walk_rows(None if plan is None else plan.steps),
+        double_support_tasks=imitation_tasks(np.zeros(len(names)), cfg.base_weight))
 
 
 def _ticks(times: np.ndarray, targets: np.ndarray, plan_arrays, frame_numbers: np.ndarray,
