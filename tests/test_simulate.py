@@ -739,15 +739,17 @@ def test_a_failed_projection_is_counted_and_flags_its_frame(nao, monkeypatch):
     # equations): the configuration before it is kept, and the failure is counted once and
     # flags one frame.
     mapping, plan, t = _shift_lift_land_walk(nao)
-    correction = contacts_module.contact_correction
+    projection_step = contacts_module.projection_step
     calls = []
 
     def failing_once(*args):
+        code, largest = projection_step(*args)
+        if code < contacts_module.STEP_CORRECTED:   # no correction in this iteration
+            return code, largest
         calls.append(1)
-        return (contacts_module.CORRECTION_FAILED if len(calls) == 5
-                else correction(*args))
+        return (contacts_module.STEP_FAILED if len(calls) == 5 else code), largest
 
-    monkeypatch.setattr(contacts_module, "contact_correction", failing_once)
+    monkeypatch.setattr(contacts_module, "projection_step", failing_once)
     result = simulate(nao, mapping, plan, CFG, frame_times=t)
     assert len(calls) > 5
     assert result.fallbacks.projection_failures == 1

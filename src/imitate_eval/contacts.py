@@ -23,12 +23,14 @@ from .balance import EQUALITY_TOL, SupportPolygon, support_polygon
 from .balance_tasks import JOINT_LIMIT_TOL_RAD
 from .kinematics import SIDES, Kinematics, KinematicsEvaluator
 from .qp_kernels import (
-    CORRECTION_FAILED,
-    CORRECTION_RELEASED,
+    STEP_CONVERGED,
+    STEP_CORRECTED,
+    STEP_CORRECTED_RELEASED,
+    STEP_FAILED,
+    STEP_OUT_OF_ITERATIONS,
+    STEP_WITHIN_TRIGGER,
     beyond_limits,
-    contact_correction,
-    integrate_configuration,
-    sole_pose_error,
+    projection_step,
 )
 
 if TYPE_CHECKING:
@@ -43,9 +45,8 @@ PROJECTION_MAX_ITER = 4
 LIMIT_VIOLATION_RAD = JOINT_LIMIT_TOL_RAD + 1e-9
 
 Pose = tuple[np.ndarray, np.ndarray]
-_PLACEMENTS = {("left",): slice(0, 1), ("right",): slice(1, 2), ("left", "right"): slice(0, 2)}
-_JACOBIAN_ROWS = {("left",): slice(0, 6), ("right",): slice(6, 12),
-                  ("left", "right"): slice(0, 12)}
+#: The first sole of each contact set (0 left, 1 right; the held soles are consecutive).
+_FIRST_SOLE = {("left",): 0, ("right",): 1, ("left", "right"): 0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,6 +101,9 @@ class ProjectionOutcome(IntEnum):
 
 
 _NOT_CHECKED, _WITHIN_TRIGGER, _CONVERGED, _OUT_OF_ITERATIONS, _FAILED = ProjectionOutcome
+#: The outcome of a projection that ends at an iteration returning this code.
+_STEP_OUTCOMES = {STEP_CONVERGED: _CONVERGED, STEP_OUT_OF_ITERATIONS: _OUT_OF_ITERATIONS,
+                  STEP_FAILED: _FAILED, STEP_WITHIN_TRIGGER: _WITHIN_TRIGGER}
 
 
 class Projection(NamedTuple):
@@ -162,35 +166,26 @@ class ContactProjector:
         sides = contacts.sides
         if not check or not sides:
             return Projection(q, evaluator.at(q), _NOT_CHECKED, False, False, math.nan)
-        select, rows = _PLACEMENTS[sides], _JACOBIAN_ROWS[sides]
-        error = self._error[:6 * len(sides)]
+        first_sole = _FIRST_SOLE[sides]
+        inputs = evaluator.kernel_inputs
         released = corrected = False
         for iteration in range(PROJECTION_MAX_ITER + 1):
-            placements = evaluator.sole_placements(q)
-            largest = sole_pose_error(placements[select], contacts.rotations, contacts.positions,
-                                      error)
-            if largest < PROJECTION_TOL:
-                outcome = _CONVERGED
+            evaluator.forward(q)
+            # One compiled call: the placements, the errors, and unless they are small enough
+            # (or this is the last iteration) the correction dq with J dq = -error, solved for
+            # -dq (J (-dq) = error) and integrated backwards (the same step without negating
+            # the error).
+            placements, corrected_q = np.empty((2, 4, 4)), np.empty_like(q)
+            code, largest = projection_step(
+                *inputs, first_sole, contacts.rotations, contacts.positions, PROJECTION_TOL,
+                trigger if iteration == 0 else -math.inf, iteration == PROJECTION_MAX_ITER,
+                EQUALITY_TOL, q, self._at_upper, self._at_lower, self.inverse_weights,
+                self._jacobians, self._error, self._minus_dq, placements, corrected_q)
+            if code < STEP_CORRECTED:
+                outcome = _STEP_OUTCOMES[code]
                 break
-            if iteration == 0 and largest < trigger:
-                outcome = _WITHIN_TRIGGER
-                break
-            if iteration == PROJECTION_MAX_ITER:
-                outcome = _OUT_OF_ITERATIONS
-                break
-            jacobian = evaluator.sole_jacobians(placements, self._jacobians)[rows]
-            # The correction is dq with J dq = -error; solved for -dq (J (-dq) = error), then
-            # integrated backwards, which is the same step without negating the error.
-            code = contact_correction(jacobian, error, EQUALITY_TOL * (1.0 + largest), q[7:],
-                                      self._at_upper, self._at_lower, self.inverse_weights,
-                                      self._minus_dq)
-            if code == CORRECTION_FAILED:
-                outcome = _FAILED
-                break
-            released = released or code == CORRECTION_RELEASED
+            released = released or code == STEP_CORRECTED_RELEASED
             corrected = True
-            corrected_q = np.empty_like(q)
-            integrate_configuration(q, self._minus_dq, -1.0, corrected_q)
             q = corrected_q
         beyond = corrected and beyond_limits(q, self._violation_lower, self._violation_upper)
         return Projection(q, evaluator.finish(q, placements), outcome, released, beyond,

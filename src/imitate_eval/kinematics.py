@@ -113,14 +113,25 @@ class KinematicsEvaluator:
                              "one independent coordinate")
         self._fold_column = np.argmax(velocity_map != 0.0, axis=1).astype(np.int64)
         self._fold_multiplier = velocity_map[np.arange(model.nv), self._fold_column].copy()
+        #: What the compiled kernels read after :meth:`forward`: the soles' rotation and
+        #: origin views (left, right), the joint and COM Jacobian views, the soles' chain
+        #: columns and the folding onto the independent coordinates.
+        self.kernel_inputs = (*self._sole_views, self._joint_jacobians, self._com_jacobian,
+                              self._support, self._fold_column, self._fold_multiplier)
 
-    def sole_placements(self, q: np.ndarray) -> np.ndarray:
-        """``(2, 4, 4)`` the soles' poses at ``q``; the evaluator's Pinocchio data is left at q
-        (forward kinematics and joint Jacobians) for :meth:`sole_jacobians` and :meth:`finish`."""
+    def forward(self, q: np.ndarray) -> None:
+        """The forward pass at ``q`` (joint placements and Jacobians, the soles' placements)
+        into the evaluator's Pinocchio data, which :attr:`kernel_inputs` view, and which
+        :meth:`finish` completes."""
         model, data = self.model, self._data
         pin.computeJointJacobians(model, data, self._expand(q))
         for fid in self._sole_frames:
             pin.updateFramePlacement(model, data, fid)
+
+    def sole_placements(self, q: np.ndarray) -> np.ndarray:
+        """``(2, 4, 4)`` the soles' poses at ``q``; the evaluator's Pinocchio data is left at q
+        (forward kinematics and joint Jacobians) for :meth:`sole_jacobians` and :meth:`finish`."""
+        self.forward(q)
         placements = np.empty((2, 4, 4))
         read_sole_placements(*self._sole_views, placements)
         return placements

@@ -625,6 +625,53 @@ def contact_correction(jacobian, error, tolerance, angles, at_upper, at_lower, i
     return CORRECTION_FAILED
 
 
+#: Return codes of :func:`projection_step` (the outcome of one iteration of the projection).
+STEP_CONVERGED, STEP_WITHIN_TRIGGER, STEP_OUT_OF_ITERATIONS, STEP_FAILED = 0, 1, 2, 3
+STEP_CORRECTED, STEP_CORRECTED_RELEASED = 4, 5
+
+
+@njit(cache=True)
+def projection_step(rotation_left, position_left, rotation_right, position_right,
+                    joint_jacobians, com_jacobian, support, fold_column, fold_multiplier,
+                    first_sole, goal_rotations, goal_positions, converged_tol, trigger, last,
+                    equality_tol, q, at_upper, at_lower, inverse_weights, jacobians, error,
+                    minus_dq, placements, corrected_q):
+    """One iteration of the contact projection (``contacts.ContactProjector.project``), after
+    the forward pass at ``q``: the soles' placements (:func:`read_sole_placements` into
+    ``placements``), the pose errors of the held soles (``goal_rotations`` ``(k, 3, 3)``,
+    ``goal_positions`` ``(k, 3)``, the soles ``first_sole .. first_sole + k - 1``;
+    :func:`sole_pose_error` into ``error``), and unless they are below ``converged_tol`` (or
+    ``trigger``), or this is the ``last`` iteration, the correction: the soles' Jacobians
+    (:func:`sole_and_com_jacobians` into ``jacobians`` ``(12, nv)``), the Gauss-Newton step
+    (:func:`contact_correction`, tolerance ``equality_tol (1 + max |error|)``, into
+    ``minus_dq``) and the corrected configuration (``corrected_q = q (-) minus_dq``). The same
+    calls as the projection made one by one, in the same order.
+
+    Returns ``(code, largest)``: one of STEP_* and ``max |error|``.
+    """
+    read_sole_placements(rotation_left, position_left, rotation_right, position_right,
+                         placements)
+    k = goal_positions.shape[0]
+    sole_error = error[:6 * k]
+    largest = sole_pose_error(placements[first_sole:first_sole + k], goal_rotations,
+                              goal_positions, sole_error)
+    if largest < converged_tol:
+        return STEP_CONVERGED, largest
+    if largest < trigger:
+        return STEP_WITHIN_TRIGGER, largest
+    if last:
+        return STEP_OUT_OF_ITERATIONS, largest
+    sole_and_com_jacobians(joint_jacobians, com_jacobian, placements, support, fold_column,
+                           fold_multiplier, False, jacobians)
+    code = contact_correction(jacobians[6 * first_sole:6 * (first_sole + k)], sole_error,
+                              equality_tol * (1.0 + largest), q[7:], at_upper, at_lower,
+                              inverse_weights, minus_dq)
+    if code == CORRECTION_FAILED:
+        return STEP_FAILED, largest
+    integrate_configuration(q, minus_dq, -1.0, corrected_q)
+    return (STEP_CORRECTED_RELEASED if code == CORRECTION_RELEASED else STEP_CORRECTED), largest
+
+
 # ------------------------------------------------------------------------ the simulation loop
 
 
@@ -802,4 +849,11 @@ def warm_up() -> None:
                         zeros(1, dtype=np.intp), zeros(nv), zeros(nv), zeros(nv),
                         zeros((4, nv)), zeros(4), zeros(nv), zeros(nv), zeros(16),
                         zeros(4, dtype=np.int64), zeros(nq))
+    for first, k in ((0, 2), (1, 1)):
+        projection_step(rotation, zeros(3), rotation, zeros(3),
+                        np.asfortranarray(zeros((6, nv))), np.asfortranarray(zeros((3, nv))),
+                        zeros((2, nv), dtype=np.bool_), zeros(nv, dtype=np.int64), ones(nv),
+                        first, np.tile(np.eye(3), (k, 1, 1)), zeros((k, 3)), 1e-7, 1e-5,
+                        False, 1e-9, q, ones(n), -ones(n), ones(nv), zeros((12, nv)),
+                        zeros(12), zeros(nv), zeros((2, 4, 4)), zeros(nq))
     _warm = True
