@@ -808,7 +808,8 @@ def compiled_double_support(loop: LoopState, tick: Tick, context: LoopContext, l
     else:
         (lam_start, working_start), budget = start, balance.DUAL_MAX_SOLVES
     n_eq = eq_rhs.shape[0]
-    linear, lower, upper, z, y = (np.empty(nv) for _ in range(5))
+    linear, lower, upper, z, y = np.empty(nv), np.empty(nv), np.empty(nv), np.empty(nv), \
+        np.empty(nv)
     ineq_rows, ineq_rhs = np.empty((p, nv)), np.empty(p)
     lam, working, next_q = np.empty(n_eq + p), np.empty(p, dtype=np.int64), np.empty_like(loop.q)
     code, n_working, solves, outside, moved_chain = double_support_tick(
