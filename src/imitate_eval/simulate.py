@@ -777,6 +777,10 @@ def _integrated(q: np.ndarray, solution: BalanceStep, outside: bool, context: Lo
 
 
 _NO_WORKING = np.zeros(0, dtype=np.int64)
+#: The constraints of the last compiled double-support tick and their QP's layout: a state
+#: keeps its constraints tuple until its contacts change, so the layout is looked up once per
+#: change (one reference swap: safe across threads).
+_LAST_DOUBLE_SUPPORT_LAYOUT: tuple = ((), None)
 
 
 def compiled_double_support(loop: LoopState, tick: Tick, context: LoopContext, legs: int
@@ -791,9 +795,13 @@ def compiled_double_support(loop: LoopState, tick: Tick, context: LoopContext, l
     if len(loop.contacts.sides) != 2 or len(constraints) != 3:
         return None
     contact_rows, limits, com_rows = constraints
+    global _LAST_DOUBLE_SUPPORT_LAYOUT
     kinematics = loop.kinematics
     nv = kinematics.jacobians.shape[1]
-    layout = qp_layout(nv, context.double_support_tasks, constraints)
+    last, layout = _LAST_DOUBLE_SUPPORT_LAYOUT
+    if constraints is not last or layout.nv != nv:
+        layout = qp_layout(nv, context.double_support_tasks, constraints)
+        _LAST_DOUBLE_SUPPORT_LAYOUT = (constraints, layout)
     if layout.inverse_weights is None or layout.size != nv:
         return None
     cfg = context.cfg
