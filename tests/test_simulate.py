@@ -516,44 +516,56 @@ def test_warm_starts_and_clarabel_do_not_change_the_simulation(nao, monkeypatch)
         assert np.abs(fast.com_m - other.com_m).max() < 1e-7
 
 
-def test_the_compiled_double_support_tick_is_the_assembled_one_to_the_last_bit(nao):
-    # Along a run with the legs imitated, then held, and a start without a warm start: at
-    # every double-support tick the compiled tick and the QP assembled part by part
-    # (build_qp, solve_qp, the integration) give the same problem, solution and state, bit
-    # for bit (the same functions in the same order; nothing may reassociate a sum).
+def _same_bits(a, b) -> None:
+    """Two NamedTuples field by field: arrays byte for byte, the rest equal (their QP and
+    solution fields compared on their own)."""
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        if isinstance(x, np.ndarray):
+            assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+        elif name not in ("qp", "solution", "layout"):
+            assert x == y, name
+
+
+def test_the_compiled_tick_is_the_assembled_one_to_the_last_bit(nao):
+    # Along a run through every mode (double support with the legs imitated and held, the
+    # shift, single support, the landing, the walk), and from a state without a warm start
+    # now and then: at every tick of a mode without a task of its own the compiled tick and
+    # the QP assembled part by part (build_qp, solve_qp, the integration) give the same
+    # problem, solution and state, bit for bit (the same functions in the same order; nothing
+    # may reassociate a sum).
+    import dataclasses
+
     import imitate_eval.simulate as simulate_module
 
-    n = int(2 * FPS)
-    t = _times(n)
-    rng = np.random.default_rng(5)
-    targets = _targets(nao, n, LHipPitch=-0.3 * np.sin(3 * t), LKneePitch=0.4 * np.sin(2 * t),
-                       RShoulderPitch=1.0 + 0.5 * np.sin(4 * t) + rng.normal(0, 0.05, n))
-    prepared = prepare(nao, _mapping(nao, targets), _plan(n, legs=t < 1.0), CFG, frame_times=t)
+    mapping, plan, t = _shift_lift_land_walk(nao)
+    plan = dataclasses.replace(plan, leg_imitation=plan.leg_imitation | (t < 0.3))
+    prepared = prepare(nao, mapping, plan, CFG, frame_times=t)
     loop, context = prepared.start, prepared.context
     compared = set()
     for k, tick in enumerate(prepared.ticks):
         loop = simulate_module.transition(loop, tick, context)
-        assert isinstance(loop.mode, simulate_module.DoubleSupport)
-        legs = simulate_module.LEGS_IMITATE if tick.legs_free else simulate_module.LEGS_HELD
-        starts = (loop, loop._replace(solution=None)) if k % 7 == 3 else (loop,)
-        for state in starts:
-            compiled = simulate_module.compiled_double_support(state, tick, context, legs)
-            assembled = simulate_module.assembled_balance(state.mode, state, tick, context,
-                                                          legs)
+        mode = loop.mode
+        legs = mode.legs
+        if legs == simulate_module.LEGS_IMITATE and not tick.legs_free:
+            legs = simulate_module.LEGS_HELD
+        # The modes with a task of their own (the shift, the landing) are assembled.
+        compiles = isinstance(mode, simulate_module._CompiledBalance)
+        assert compiles == (mode.tasks(loop, tick, context) == ())
+        for state in ((loop, loop._replace(solution=None)) if k % 7 == 3 else (loop,)
+                      ) if compiles else ():
+            compiled = simulate_module.compiled_support_tick(mode, state, tick, context, legs)
             assert compiled is not None
-            for a, b in ((compiled.solution.qp, assembled.solution.qp),
-                         (compiled.solution, assembled.solution), (compiled, assembled)):
-                for name, x, y in zip(a._fields, a, b, strict=True):
-                    if isinstance(x, np.ndarray):
-                        assert x.tobytes() == y.tobytes() and x.shape == y.shape, name
-                    elif name not in ("qp", "solution", "layout"):
-                        assert x == y, name
+            assembled = simulate_module.assembled_balance(mode, state, tick, context, legs)
+            _same_bits(compiled.solution.qp, assembled.solution.qp)
+            _same_bits(compiled.solution, assembled.solution)
+            _same_bits(compiled, assembled)
             assert compiled.solution.qp.layout is assembled.solution.qp.layout
-            compared.add((legs, state.solution is None, compiled.solution.status))
+            compared.add((mode.name, legs, state.solution is None))
         loop, _ = simulate_module.step(loop, tick, context)
-    assert {legs for legs, _, _ in compared} == {simulate_module.LEGS_IMITATE,
+    assert {name for name, _, _ in compared} == {"double", "single", "walking"}
+    assert {legs for _, legs, _ in compared} == {simulate_module.LEGS_IMITATE,
                                                  simulate_module.LEGS_HELD}
-    assert {cold for _, cold, _ in compared} == {True, False}
+    assert {cold for _, _, cold in compared} == {True, False}
 
 
 @pytest.mark.slow

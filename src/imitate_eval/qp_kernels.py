@@ -737,19 +737,21 @@ def point_signed_distance(vertices, normals, offsets, x, y):
 
 
 @njit(cache=True)
-def double_support_tick(values, rates, q, gain, leg_rule, is_leg, leg_hold, is_arm, arm_hold,
-                        joint_weight, jacobians, com, normals, offsets, margin, dt,
-                        upper_over_dt, lower_over_dt, velocity_limit, inverse_weights, eq_rhs,
-                        lam_start, working_start, max_solves, equality_tol, feasibility_tol,
-                        multiplier_tol, chain, linear, lower, upper, ineq_rows, ineq_rhs, z, y,
-                        lam, working, next_q):
-    """One double-support balancer tick, compiled whole (the common tick of a session): the
-    joints' target velocities (:func:`tick_target_velocity`, arms free), the QP that
-    ``balance.build_qp`` assembles from the imitation tasks and the constraints of both soles
-    held (cost ``joint_weight/2 |v_j - target|^2`` plus the base's weight: linear term
-    ``-joint_weight * target`` on the joints, 0 on the base; equality rows: the soles'
-    Jacobians, ``jacobians[:12] v = eq_rhs``; bounds: :func:`joint_velocity_bounds`; inequality
-    rows: :func:`com_polygon_rows`), its first solve as ``balance.solve_qp`` makes it
+def support_tick(values, rates, q, gain, leg_rule, arms_held, is_leg, leg_hold, is_arm,
+                 arm_hold, joint_weight, jacobians, placements, com, first_row, swing_side,
+                 normals, offsets, margin, dt, upper_over_dt, lower_over_dt, velocity_limit,
+                 inverse_weights, eq_rhs, lam_start, working_start, max_solves, equality_tol,
+                 feasibility_tol, multiplier_tol, chain, linear, lower, upper, ineq_rows,
+                 ineq_rhs, z, y, lam, working, next_q):
+    """One balancer tick of a mode with no task of its own (double or single support, walking:
+    most ticks of a session), compiled whole: the joints' target velocities
+    (:func:`tick_target_velocity`), the QP that ``balance.build_qp`` assembles from the
+    imitation tasks and the constraints of the soles held (cost ``joint_weight/2 |v_j -
+    target|^2`` plus the base's weight: linear term ``-joint_weight * target`` on the joints, 0
+    on the base; equality rows: the held soles' Jacobians, ``jacobians[first_row:first_row + m]
+    v = eq_rhs``; bounds: :func:`joint_velocity_bounds`; inequality rows: with a sole swinging
+    (``swing_side`` 0 left, 1 right, -1 none) its :func:`ground_row` first, then
+    :func:`com_polygon_rows`), its first solve as ``balance.solve_qp`` makes it
     (:func:`dual_solve` from ``lam_start`` and ``working_start``, within ``max_solves``), the
     integration (:func:`integrate_configuration`) and the tick's two tests: whether the COM's
     projection is outside the polygon (:func:`least_slack` < 0) and whether v moved a sole chain
@@ -764,17 +766,22 @@ def double_support_tick(values, rates, q, gain, leg_rule, is_leg, leg_hold, is_a
     ``solve_qp`` does, from a restart; ``next_q`` and ``moved_chain`` are then not set).
     """
     target = np.empty(values.shape[0])
-    tick_target_velocity(values, rates, q[7:], gain, leg_rule, False, is_leg, leg_hold, is_arm,
-                         arm_hold, target)
+    tick_target_velocity(values, rates, q[7:], gain, leg_rule, arms_held, is_leg, leg_hold,
+                         is_arm, arm_hold, target)
     linear[:] = 0.0
     scaled_into(linear, 6, target, -joint_weight)
     joint_velocity_bounds(q, dt, upper_over_dt, lower_over_dt, velocity_limit, lower, upper)
-    com_polygon_rows(normals, offsets, com, jacobians, margin, dt, ineq_rows, ineq_rhs)
+    row = 0
+    if swing_side >= 0:
+        ground_row(jacobians, placements, swing_side, dt, ineq_rows[:1], ineq_rhs[:1])
+        row = 1
+    com_polygon_rows(normals, offsets, com, jacobians, margin, dt, ineq_rows[row:],
+                     ineq_rhs[row:])
     outside = least_slack(normals, offsets, com) < 0.0
     code, n_working, solves = dual_solve(
-        jacobians[:eq_rhs.shape[0]], eq_rhs, ineq_rows, ineq_rhs, inverse_weights, lower, upper,
-        linear, lam_start, working_start, equality_tol, max_solves, feasibility_tol,
-        multiplier_tol, z, y, lam, working)
+        jacobians[first_row:first_row + eq_rhs.shape[0]], eq_rhs, ineq_rows, ineq_rhs,
+        inverse_weights, lower, upper, linear, lam_start, working_start, equality_tol,
+        max_solves, feasibility_tol, multiplier_tol, z, y, lam, working)
     moved_chain = False
     if code != DUAL_FAILED:
         integrate_configuration(q, z, dt, next_q)
@@ -842,13 +849,14 @@ def warm_up() -> None:
     beyond_limits(zeros(nq), zeros(n), ones(n))
     square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     point_signed_distance(square, square, zeros(4), 0.5, 0.5)
-    double_support_tick(zeros(n), zeros(n), q, 1.0, 0, mask, zeros(n), mask, zeros(n), 1.0,
-                        zeros((15, nv)), zeros(3), square, zeros(4), 0.01, 0.02, zeros(n),
-                        zeros(n), ones(n), readonly(ones(nv)), readonly(zeros(12)), zeros(12),
-                        zeros(0, dtype=np.int64), 1, 1e-9, 1e-10, 1e-9,
-                        zeros(1, dtype=np.intp), zeros(nv), zeros(nv), zeros(nv),
-                        zeros((4, nv)), zeros(4), zeros(nv), zeros(nv), zeros(16),
-                        zeros(4, dtype=np.int64), zeros(nq))
+    for first_row, swing, p in ((0, -1, 4), (6, 0, 5)):
+        support_tick(zeros(n), zeros(n), q, 1.0, 0, False, mask, zeros(n), mask, zeros(n), 1.0,
+                     zeros((15, nv)), placements, zeros(3), first_row, swing, square, zeros(4),
+                     0.01, 0.02, zeros(n), zeros(n), ones(n), readonly(ones(nv)),
+                     readonly(zeros(12 - first_row)), zeros(12 - first_row),
+                     zeros(0, dtype=np.int64), 1, 1e-9, 1e-10, 1e-9, zeros(1, dtype=np.intp),
+                     zeros(nv), zeros(nv), zeros(nv), zeros((p, nv)), zeros(p), zeros(nv),
+                     zeros(nv), zeros(12 - first_row + p), zeros(p, dtype=np.int64), zeros(nq))
     for first, k in ((0, 2), (1, 1)):
         projection_step(rotation, zeros(3), rotation, zeros(3),
                         np.asfortranarray(zeros((6, nv))), np.asfortranarray(zeros((3, nv))),

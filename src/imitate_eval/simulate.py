@@ -77,8 +77,11 @@ from .balance import (
     warm_start_of,
 )
 from .balance_tasks import (
+    ComInPolygon,
     ComVelocityTask,
+    GroundClearance,
     JointLimits,
+    SoleContacts,
     SoleTwistTask,
     imitation_tasks,
     support_constraints,
@@ -89,11 +92,11 @@ from .errors import SessionInputError
 from .kinematics import SIDES, Kinematics, KinematicsEvaluator
 from .qp_kernels import (
     DUAL_FAILED,
-    double_support_tick,
     integrate_configuration,
     largest_magnitude,
     least_slack,
     point_signed_distance,
+    support_tick,
     tick_target_velocity,
     warm_up,
 )
@@ -391,8 +394,9 @@ class LoopContext:
     #: Where each sole belongs relative to the other, in the other's frame (the landing).
     home_offset: dict[str, np.ndarray]
     walk_rows: list
-    #: The imitation tasks of double support, for their layout's key (targets not read).
-    double_support_tasks: tuple = ()
+    #: The imitation tasks alone (a mode with no task of its own), for their layout's key
+    #: (targets not read).
+    joint_tasks: tuple = ()
 
     def contact_set(self, anchors) -> ContactSet:
         return ContactSet.of(self.robot, self.cfg.support_polygon, anchors)
@@ -507,10 +511,21 @@ class _AssembledBalance:
         return assembled_balance(self, loop, tick, context, legs)
 
 
+class _CompiledBalance(_AssembledBalance):
+    """A mode with no task of its own (its ``tasks`` are none): its balancer step runs as one
+    compiled tick (:func:`compiled_support_tick`), assembled only where the contacts'
+    constraints are not those the kernel writes."""
+
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced:
+        balanced = compiled_support_tick(self, loop, tick, context, legs)
+        return assembled_balance(self, loop, tick, context, legs) if balanced is None \
+            else balanced
+
+
 @dataclass(frozen=True)
-class DoubleSupport(_AssembledBalance):
-    """Both soles fixed; the robot imitates (its legs where the plan allows). Its balancer
-    step, the common one, runs as one compiled tick (:func:`compiled_double_support`)."""
+class DoubleSupport(_CompiledBalance):
+    """Both soles fixed; the robot imitates (its legs where the plan allows)."""
 
     name: ClassVar[str] = "double"
     legs: ClassVar[int] = LEGS_IMITATE
@@ -526,12 +541,6 @@ class DoubleSupport(_AssembledBalance):
 
     def tasks(self, loop: LoopState, tick: Tick, context: LoopContext) -> tuple:
         return ()
-
-    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
-                ) -> Balanced:
-        balanced = compiled_double_support(loop, tick, context, legs)
-        return assembled_balance(self, loop, tick, context, legs) if balanced is None \
-            else balanced
 
 
 @dataclass(frozen=True, eq=False)
@@ -582,7 +591,7 @@ class ShiftingCom(_AssembledBalance):
 
 
 @dataclass(frozen=True)
-class SingleSupport(_AssembledBalance):
+class SingleSupport(_CompiledBalance):
     """One sole fixed (``side``), the other leg free; the COM stays inside that foot."""
 
     side: str
@@ -672,7 +681,7 @@ class LoweringSwingFoot(_Landing):
 
 
 @dataclass(frozen=True)
-class Walking(_AssembledBalance):
+class Walking(_CompiledBalance):
     """Double -> walking (paper 4.3): the arms hold the posture they had just before, the legs
     their targets; the planned steps move the whole robot (base and both sole anchors)
     kinematically. A walk asked on one foot starts after the landing and takes every step."""
@@ -777,57 +786,93 @@ def _integrated(q: np.ndarray, solution: BalanceStep, outside: bool, context: Lo
 
 
 _NO_WORKING = np.zeros(0, dtype=np.int64)
-#: The constraints of the last compiled double-support tick and their QP's layout: a state
-#: keeps its constraints tuple until its contacts change, so the layout is looked up once per
-#: change (one reference swap: safe across threads).
-_LAST_DOUBLE_SUPPORT_LAYOUT: tuple = ((), None)
 
 
-def compiled_double_support(loop: LoopState, tick: Tick, context: LoopContext, legs: int
-                            ) -> Balanced | None:
-    """Double support's balancer step as one compiled tick
-    (:func:`~imitate_eval.qp_kernels.double_support_tick`): the same QP as
-    :func:`assembled_balance` builds from the imitation tasks and both soles' constraints, its
-    first solve, the integration; only a solve that does not settle goes on in Python
-    (:func:`~imitate_eval.balance.solve_qp`, from its restart). None where the constraints are
-    not those the kernel writes (then the step is assembled)."""
-    constraints = loop.constraints
-    if len(loop.contacts.sides) != 2 or len(constraints) != 3:
+class _SupportTickPlan(NamedTuple):
+    """What :func:`compiled_support_tick` reads of a constraints tuple: its QP's layout, the
+    parts, the first row of the held soles' Jacobians and the swinging sole (-1: none)."""
+
+    layout: object
+    contact_rows: SoleContacts
+    limits: JointLimits
+    com_rows: ComInPolygon
+    first_row: int
+    swing_side: int
+
+
+def _support_tick_plan(constraints: tuple, nv: int, context: LoopContext
+                       ) -> _SupportTickPlan | None:
+    """The plan of a constraints tuple the kernel writes (the held soles, the joint limits,
+    the ground under a swinging sole, the COM in the polygon, in that order, one period
+    throughout), or None."""
+    if len(constraints) == 3:
+        (contact_rows, limits, com_rows), swing = constraints, None
+    elif len(constraints) == 4:
+        contact_rows, limits, swing, com_rows = constraints
+        if not isinstance(swing, GroundClearance) or swing.dt_s != limits.dt_s:
+            return None
+    else:
         return None
-    contact_rows, limits, com_rows = constraints
-    global _LAST_DOUBLE_SUPPORT_LAYOUT
-    kinematics = loop.kinematics
-    nv = kinematics.jacobians.shape[1]
-    last, layout = _LAST_DOUBLE_SUPPORT_LAYOUT
-    if constraints is not last or layout.nv != nv:
-        layout = qp_layout(nv, context.double_support_tasks, constraints)
-        _LAST_DOUBLE_SUPPORT_LAYOUT = (constraints, layout)
+    if not (isinstance(contact_rows, SoleContacts) and isinstance(limits, JointLimits)
+            and isinstance(com_rows, ComInPolygon) and com_rows.dt_s == limits.dt_s
+            == context.cfg.dt_s):
+        return None
+    layout = qp_layout(nv, context.joint_tasks, constraints)
     if layout.inverse_weights is None or layout.size != nv:
         return None
+    return _SupportTickPlan(layout, contact_rows, limits, com_rows,
+                            6 * SIDES.index(contact_rows.sides[0]),
+                            -1 if swing is None else SIDES.index(swing.side))
+
+
+#: The constraints of the last compiled tick and their plan: a state keeps its constraints
+#: tuple until its contacts change, so the plan is made once per change (one reference swap:
+#: safe across threads).
+_LAST_SUPPORT_TICK_PLAN: tuple = ((), 0, None)
+
+
+def compiled_support_tick(mode: ModeState, loop: LoopState, tick: Tick, context: LoopContext,
+                          legs: int) -> Balanced | None:
+    """The balancer step of a mode with no task of its own as one compiled tick
+    (:func:`~imitate_eval.qp_kernels.support_tick`): the same QP as :func:`assembled_balance`
+    builds from the imitation tasks and the soles' constraints, its first solve, the
+    integration; only a solve that does not settle goes on in Python
+    (:func:`~imitate_eval.balance.solve_qp`, from its restart). None where the constraints are
+    not those the kernel writes (then the step is assembled)."""
+    global _LAST_SUPPORT_TICK_PLAN
+    constraints, kinematics = loop.constraints, loop.kinematics
+    nv = kinematics.jacobians.shape[1]
+    last, last_nv, plan = _LAST_SUPPORT_TICK_PLAN
+    if constraints is not last or last_nv != nv:
+        plan = _support_tick_plan(constraints, nv, context)
+        _LAST_SUPPORT_TICK_PLAN = (constraints, nv, plan)
+    if plan is None:
+        return None
+    layout, contact_rows, limits, com_rows, first_row, swing_side = plan
     cfg = context.cfg
     eq_rows, eq_rhs = contact_rows.rows(kinematics)
     polygon = com_rows.polygon
-    p = polygon.offsets_m.shape[0]
-    start = warm_start_of(eq_rhs.shape[0], p, loop.solution)
+    n_eq = eq_rhs.shape[0]
+    p = polygon.offsets_m.shape[0] + (swing_side >= 0)
+    start = warm_start_of(n_eq, p, loop.solution)
     # The budgets and tolerances as solve_qp reads them (at the call).
     if start is None:
-        lam_start, working_start, budget = np.zeros(eq_rhs.shape[0]), _NO_WORKING, \
+        lam_start, working_start, budget = np.zeros(n_eq), _NO_WORKING, \
             balance.RESTART_MAX_SOLVES
     else:
         (lam_start, working_start), budget = start, balance.DUAL_MAX_SOLVES
-    n_eq = eq_rhs.shape[0]
     linear, lower, upper, z, y = np.empty(nv), np.empty(nv), np.empty(nv), np.empty(nv), \
         np.empty(nv)
     ineq_rows, ineq_rhs = np.empty((p, nv)), np.empty(p)
     lam, working, next_q = np.empty(n_eq + p), np.empty(p, dtype=np.int64), np.empty_like(loop.q)
-    code, n_working, solves, outside, moved_chain = double_support_tick(
+    code, n_working, solves, outside, moved_chain = support_tick(
         tick.target_rad, tick.target_rate, loop.q, cfg.feedback_gain_per_s, legs,
-        context.leg_mask, loop.leg_hold, context.arm_mask, loop.arm_hold,
-        context.double_support_tasks[0].weight, kinematics.jacobians, kinematics.com_m,
-        polygon.normals, polygon.offsets_m, com_rows.margin_m, cfg.dt_s, limits.upper_over_dt,
-        limits.lower_over_dt, limits.velocity_limit_rad_s, layout.inverse_weights, eq_rhs,
-        lam_start, working_start, budget, balance.EQUALITY_TOL, balance.FEASIBILITY_TOL,
-        balance.MULTIPLIER_TOL,
+        mode.arms_held, context.leg_mask, loop.leg_hold, context.arm_mask, loop.arm_hold,
+        context.joint_tasks[0].weight, kinematics.jacobians, kinematics.sole_placements,
+        kinematics.com_m, first_row, swing_side, polygon.normals, polygon.offsets_m,
+        com_rows.margin_m, cfg.dt_s, limits.upper_over_dt, limits.lower_over_dt,
+        limits.velocity_limit_rad_s, layout.inverse_weights, eq_rhs, lam_start, working_start,
+        budget, balance.EQUALITY_TOL, balance.FEASIBILITY_TOL, balance.MULTIPLIER_TOL,
         context.chain, linear, lower, upper, ineq_rows, ineq_rhs, z, y, lam, working, next_q)
     qp = BalanceQP(layout, linear, eq_rows, eq_rhs, ineq_rows, ineq_rhs, lower, upper)
     if code == DUAL_FAILED:
@@ -1230,7 +1275,7 @@ def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan | None,
         joint_limits=JointLimits.of(robot, cfg.dt_s),
         leg_mask=legs, arm_mask=arms, chain=np.flatnonzero(chain), home_offset=home_offset,
         walk_rows=_walk_rows(None if plan is None else plan.steps),
-        double_support_tasks=imitation_tasks(np.zeros(len(names)), cfg.base_weight))
+        joint_tasks=imitation_tasks(np.zeros(len(names)), cfg.base_weight))
 
 
 def _ticks(times: np.ndarray, targets: np.ndarray, plan_arrays, frame_numbers: np.ndarray,
