@@ -411,7 +411,10 @@ class LoopContext:
 class ModeState(Protocol):
     """A mode of the loop (the classes below): the output ``name`` of its frames, how the legs
     and arms are driven, its transitions (``next``: the new :class:`LoopState`, or the one
-    given when nothing changes) and the QP tasks it adds to the joints' targets."""
+    given when nothing changes) and the QP tasks it adds to the joints' targets. A mode may
+    also have ``balance(loop, tick, context, legs) -> Balanced``, its own balancer step (the
+    compiled tick of the modes below without a task of their own); without one, the step is
+    assembled from its tasks (:func:`assembled_balance`)."""
 
     name: ClassVar[str]
     legs: ClassVar[int]
@@ -420,9 +423,6 @@ class ModeState(Protocol):
     def next(self, loop: LoopState, tick: Tick, context: LoopContext) -> LoopState: ...
 
     def tasks(self, loop: LoopState, tick: Tick, context: LoopContext) -> tuple: ...
-
-    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
-                ) -> Balanced: ...
 
 
 class LoopState(NamedTuple):
@@ -513,12 +513,14 @@ class _AssembledBalance:
 
 class _CompiledBalance(_AssembledBalance):
     """A mode with no task of its own (its ``tasks`` are none): its balancer step runs as one
-    compiled tick (:func:`compiled_support_tick`), assembled only where the contacts'
-    constraints are not those the kernel writes."""
+    compiled tick (:func:`compiled_support_tick`), assembled where the mode has tasks after
+    all (a subclass may add some) or the contacts' constraints are not those the kernel
+    writes."""
 
     def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
                 ) -> Balanced:
-        balanced = compiled_support_tick(self, loop, tick, context, legs)
+        balanced = None if self.tasks(loop, tick, context) else compiled_support_tick(
+            self, loop, tick, context, legs)
         return assembled_balance(self, loop, tick, context, legs) if balanced is None \
             else balanced
 
@@ -896,7 +898,10 @@ def step(loop: LoopState, tick: Tick, context: LoopContext) -> tuple[LoopState, 
     if legs == LEGS_IMITATE and not tick.legs_free:
         legs = LEGS_HELD
     leg_hold = tick.target_rad if legs == LEGS_IMITATE else loop.leg_hold
-    solution, next_q, outside, moved_chain = mode.balance(loop, tick, context, legs)
+    own_balance = getattr(mode, "balance", None)
+    solution, next_q, outside, moved_chain = (
+        assembled_balance(mode, loop, tick, context, legs) if own_balance is None
+        else own_balance(loop, tick, context, legs))
     fallbacks = loop.fallbacks
     if solution.clarabel_status and solution.clarabel_status != "Solved":
         fallbacks |= Fallback.CLARABEL_NOT_SOLVED
