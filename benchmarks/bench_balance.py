@@ -8,8 +8,11 @@
   through the real stages: ``mapping.map_session``, ``modes.plan_modes``, ``simulate.simulate``.
   Reported over ``REPEATS`` runs (best and median): the mean wall time of one balancer step as
   the simulation measures it (kinematics, QP build and solve, integration and contact
-  projection; the project's target is <= 100 us), the share of steps by solver path, the
-  Schur solves per step, and the end-to-end seconds (mapping + modes + simulation).
+  projection; the project's target is <= 100 us); the whole ``simulate`` call's wall and CPU
+  time over its steps (``simulate_*_per_step_us``: everything the loop does per step besides,
+  the mode states, the walk, recording, and the set-up and frames table); the share of steps
+  by solver path, the Schur solves per step, and the end-to-end seconds (mapping + modes +
+  simulation; writing a run is in ``bench_report``).
 * ``smooth_session``: the same for a hand-made 10-minute session (smooth arm and head motion, a
   stand on one foot and a ten-step walk every 30 s), one run.
 * ``qp``: build + solve alone at fixed states, per path (closed form, clipped, active set, a
@@ -194,12 +197,16 @@ def _noisy_figures(robot, config) -> dict:
         mapping = map_session(session, robot, config)
         mapped = time.perf_counter()
         plan = plan_modes(session, config)
-        planned = time.perf_counter()
+        planned, cpu_planned = time.perf_counter(), time.process_time()
         result = simulate(robot, mapping, plan, config.balance, frame_times=session.time_s,
                           frame_numbers=session.frame)
-        done = time.perf_counter()
+        done, cpu_done = time.perf_counter(), time.process_time()
+        steps = max(result.n_steps, 1)
         runs.append({"reference_matvec_us": round(matvec, 3),
                      "mean_step_us": round(float(result.mean_step_us), 1),
+                     "simulate_wall_per_step_us": round((done - planned) / steps * 1e6, 1),
+                     "simulate_cpu_per_step_us": round((cpu_done - cpu_planned) / steps * 1e6,
+                                                       1),
                      "mapping_s": round(mapped - started, 3),
                      "modes_s": round(planned - mapped, 3),
                      "simulate_s": round(done - planned, 3),
@@ -217,6 +224,8 @@ def _noisy_figures(robot, config) -> dict:
         **_session_figures(result, runs[-1]["simulate_s"]),
         "runs": runs,
         "mean_step_us_over_runs": best_and_median("mean_step_us"),
+        "simulate_wall_per_step_us_over_runs": best_and_median("simulate_wall_per_step_us"),
+        "simulate_cpu_per_step_us_over_runs": best_and_median("simulate_cpu_per_step_us"),
         "end_to_end_s_over_runs": best_and_median("end_to_end_s"),
         "reference_matvec_us_over_runs": best_and_median("reference_matvec_us"),
         "faster_than_real_time": round(duration / min(r["end_to_end_s"] for r in runs), 1),
