@@ -65,6 +65,18 @@ class MappingConfig:
                                   doc="a limb point whose bone length is this far off both its "
                                       "running mean and its last plausible value is a leaping "
                                       "error")
+    arm_shrinkage: bool = _spec(True,
+                                doc="with the limb fit: each arm bone's direction in its "
+                                    "upper-torso frame is shrunk towards its running mean as "
+                                    "far as the point noise its length residuals measure "
+                                    "explains its variation (false: the fitted directions)")
+    arm_shrinkage_tau_s: float = _spec(1.0, 0.01, 600.0,
+                                       doc="the arm shrinkage's running mean and variance of "
+                                           "each bone's direction span about this long")
+    arm_shrinkage_max_sd: float = _spec(1.0, 0.0, 100.0,
+                                        doc="the arm shrinkage moves a direction component at "
+                                            "most this many of its noise standard deviations "
+                                            "towards its running mean")
     inferred_policy: str = _spec("use", choices=("use", "hold"),
                                  doc="inferred joints: 'use' them (flagged) or 'hold' the last "
                                      "value as for untracked joints")

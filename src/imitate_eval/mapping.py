@@ -317,6 +317,12 @@ class AngleRules:
     #: Knee and ankle on the plane through the hip holding the lower torso's forward axis: only
     #: for legs without a twist joint (NAO's, HipYawPitch held), :func:`_leg_plane_params`.
     leg_plane: bool = True
+    #: With the limb fit: each arm bone's direction in its upper-torso frame shrunk towards its
+    #: running mean over ``arm_shrink_tau_s`` as far as the bone lengths' noise explains its
+    #: variation (``mapping_kernels._arm_shrinkage``).
+    arm_shrinkage: bool = True
+    arm_shrink_tau_s: float = 1.0
+    arm_shrink_max_sd: float = 1.0
 
     @classmethod
     def from_config(cls, mapping: MappingConfig) -> AngleRules:
@@ -330,7 +336,10 @@ class AngleRules:
                    outlier_m=mapping.torso_outlier_m,
                    bend_shrinkage=mapping.torso_bend_shrinkage,
                    limb_fit=mapping.limb_fit and mapping.temporal_filter == "torso-template",
-                   limb_tau_s=mapping.limb_length_tau_s, limb_outlier_m=mapping.limb_outlier_m)
+                   limb_tau_s=mapping.limb_length_tau_s, limb_outlier_m=mapping.limb_outlier_m,
+                   arm_shrinkage=mapping.arm_shrinkage,
+                   arm_shrink_tau_s=mapping.arm_shrinkage_tau_s,
+                   arm_shrink_max_sd=mapping.arm_shrinkage_max_sd)
 
     def params(self) -> np.ndarray:
         """The kernel's parameter array (``mapping_kernels.P_*``)."""
@@ -341,7 +350,9 @@ class AngleRules:
                          1.0 if self.limb_fit and self.torso_template else 0.0,
                          self.limb_tau_s, self.limb_outlier_m,
                          1.0 if self.limb_anchor else 0.0,
-                         1.0 if self.leg_plane else 0.0])
+                         1.0 if self.leg_plane else 0.0,
+                         1.0 if self.arm_shrinkage else 0.0, self.arm_shrink_tau_s,
+                         self.arm_shrink_max_sd])
 
 
 #: The plain per-frame formulas (``[mapping] temporal_filter = "none"``): no blending, no torso

@@ -94,7 +94,8 @@ _THIGH = (7, 8)
 #: Parameters (``params`` array of :func:`galvvj_step`), by position.
 P_DEGENERATE, P_ILL, P_WELL, P_HYPEREXTENSION, P_TEMPLATE, P_TAU, P_OUTLIER, P_SHRINK = range(8)
 P_LIMB, P_LIMB_TAU, P_LIMB_OUTLIER, P_LIMB_ANCHOR, P_LEG_PLANE = range(8, 13)
-N_PARAMS = 13
+P_ARM_SHRINK, P_ARM_SHRINK_TAU, P_ARM_SHRINK_MAX_SD = 13, 14, 15
+N_PARAMS = 16
 
 TRIVIAL_M = 1e-12        # a link shorter than this is missing
 NAN = math.nan
@@ -113,7 +114,13 @@ S_BEND = S_WHOLE + 12 + 3 * len(WHOLE_BODY)
 # running lengths of the two bones, their lengths in the last plausible frame.
 S_LIMB = S_BEND + 15
 LIMB_STATE = 6
-STATE_SIZE = S_LIMB + 4 * LIMB_STATE
+# The arm shrinkage (left arm, right arm): time of the last update, the two bones' running
+# lengths before it, their lengths' robust running variance, then per bone the running mean
+# (3) and variance (3) of its direction in the upper-torso frame and the running mean of its
+# noise variance (1).
+S_ARM_SHRINK = S_LIMB + 4 * LIMB_STATE
+ARM_SHRINK_STATE = 5 + 2 * 7
+STATE_SIZE = S_ARM_SHRINK + 2 * ARM_SHRINK_STATE
 
 
 def initial_state(initial_angles: np.ndarray) -> np.ndarray:
@@ -791,15 +798,126 @@ def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
     return out
 
 
+#: A bone-length residual beyond this many running standard deviations counts at this many in
+#: the arm shrinkage's noise estimate (Kinect's leaps below ``limb_outlier_m`` would otherwise
+#: inflate it), once the chain has been fitted in more than :data:`WINSOR_AFTER_FRAMES` frames.
+WINSOR_SD = 3.0
+WINSOR_AFTER_FRAMES = 5
+
+
+@_compiled(inline="always")
+def _winsorised(r, var, frames):
+    limit = WINSOR_SD * math.sqrt(var)
+    if frames > WINSOR_AFTER_FRAMES and abs(r) > limit:
+        return math.copysign(limit, r)
+    return r
+
+
+@_compiled(inline="always")
+def _shrunk_component(d, st, i, alpha, c, max_sd):
+    """Component ``i`` of a direction shrunk towards its running mean (``st[i]``, variance
+    ``st[3 + i]``, updated here with weight ``alpha``) by ``S / (S + c)``, ``S`` the running
+    variance less the noise's running mean ``st[6]``, by at most ``max_sd`` noise deviations
+    ``sqrt(c)``: ``(value, weight)``."""
+    e = d[i] - st[i]
+    st[i] += alpha * e
+    st[3 + i] = (1.0 - alpha) * (st[3 + i] + alpha * e * e)
+    if not c > 0.0:
+        return d[i], 1.0
+    s = max(st[3 + i] - st[6], 0.0)
+    w = s / (s + c)
+    # The pull towards the mean is at most max_sd noise deviations: a change far beyond noise
+    # (a motion starting) is not held back by a variance still catching up.
+    limit = max_sd * math.sqrt(c)
+    pull = min(max((1.0 - w) * (d[i] - st[i]), -limit), limit)
+    return d[i] - pull, w
+
+
+@_compiled()
+def _shrunk_direction(d, st, alpha, c, max_sd):
+    """The unit direction ``d`` (3 components in a torso frame) shrunk per component towards
+    its running mean as far as the noise variance ``c`` (per component) explains its running
+    variance (the empirical-Bayes rule of :func:`_shrunk_rotation`), and whether it moved."""
+    st[6] += alpha * (c - st[6])
+    x, wx = _shrunk_component(d, st, 0, alpha, c, max_sd)
+    y, wy = _shrunk_component(d, st, 1, alpha, c, max_sd)
+    z, wz = _shrunk_component(d, st, 2, alpha, c, max_sd)
+    if not (wx < 1.0 or wy < 1.0 or wz < 1.0):
+        return d, False
+    v = (x, y, z)
+    return _mul(v, 1.0 / _norm(v)), True
+
+
+@_compiled()
+def _arm_shrinkage(pl, t, params, state, lu, ru):
+    """The arm shrinkage (``P_ARM_SHRINK``, after the limb fit), in place on the limb points
+    ``pl``: in each frame in which an arm's chain was fitted, the direction of its upper arm
+    and of its forearm, each in the arm's upper-torso frame, is shrunk per component towards
+    its running mean (over ``P_ARM_SHRINK_TAU``) by ``S / (S + C)``: ``C`` the direction's
+    noise variance, the point noise that the bone's length residuals measure (a rigid bone's
+    length changes only by error; a robust running variance over ``P_LIMB_TAU``) over the
+    squared bone length, ``S`` the running variance less ``C``'s running mean. Where the
+    direction varies far more than noise does (the arm moving) it is left as measured; where
+    no more (the arm held), the running mean decides. The bones keep their fitted lengths. A
+    noise-free skeleton (length variance under ``SHRINK_MIN_VARIANCE_M2``) is left exactly as
+    it is."""
+    tau_d, tau_l = params[P_ARM_SHRINK_TAU], params[P_LIMB_TAU]
+    max_sd = params[P_ARM_SHRINK_MAX_SD]
+    for c in range(2):
+        st = state[S_LIMB + LIMB_STATE * c:S_LIMB + LIMB_STATE * (c + 1)]
+        if not (st[0] > 0.0 and st[1] == t):       # the chain was not fitted in this frame
+            continue
+        sh = state[S_ARM_SHRINK + ARM_SHRINK_STATE * c:S_ARM_SHRINK + ARM_SHRINK_STATE * (c + 1)]
+        root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
+        a, b = st[2], st[3]
+        if st[0] == 1.0:                             # the chain (re)started: so do its stats
+            for i in range(ARM_SHRINK_STATE):
+                sh[i] = 0.0
+            sh[1], sh[2] = a, b
+            alpha = beta = 1.0
+        else:
+            dt = max(t - sh[0], 0.0)
+            beta = max(dt / (tau_l + dt), 1.0 / st[0])
+            alpha = max(dt / (tau_d + dt), 1.0 / st[0])
+        sh[0] = t
+        # The measured lengths' residuals from the running lengths before this frame's update.
+        r1 = _winsorised(st[4] - sh[1], sh[3], st[0])
+        r2 = _winsorised(st[5] - sh[2], sh[4], st[0])
+        sh[3] = (1.0 - beta) * (sh[3] + beta * r1 * r1)
+        sh[4] = (1.0 - beta) * (sh[4] + beta * r2 * r2)
+        sh[1], sh[2] = a, b
+        frame = lu if c == 0 else ru
+        if not (_finite3(frame[0]) and _finite3(frame[1]) and _finite3(frame[2])):
+            continue
+        root, mid, end = _v(pl, root_j), _v(pl, mid_j), _v(pl, end_j)
+        c1 = sh[3] / (a * a) if sh[3] > SHRINK_MIN_VARIANCE_M2 else 0.0
+        c2 = sh[4] / (b * b) if sh[4] > SHRINK_MIN_VARIANCE_M2 else 0.0
+        u = _mul(_sub(mid, root), 1.0 / a)
+        f = _mul(_sub(end, mid), 1.0 / b)
+        du, moved_u = _shrunk_direction((_dot(frame[0], u), _dot(frame[1], u),
+                                         _dot(frame[2], u)), sh[5:12], alpha, c1, max_sd)
+        df, moved_f = _shrunk_direction((_dot(frame[0], f), _dot(frame[1], f),
+                                         _dot(frame[2], f)), sh[12:19], alpha, c2, max_sd)
+        if moved_u:
+            mid = _add(root, _mul(_combo(frame, du), a))
+            pl[mid_j, 0], pl[mid_j, 1], pl[mid_j, 2] = mid
+        if moved_u or moved_f:
+            pl[end_j, 0], pl[end_j, 1], pl[end_j, 2] = _add(mid, _mul(
+                _combo(frame, df) if moved_f else f, b))
+
+
 @_compiled()
 def step_points(p, t, variant, params, state, scratch):
     """The points and torso frames of one frame's step: ``(pl, lu, ru, ll, rl, head)``, the
-    points the limb vectors are read from (:func:`_limb_points`) and the five torso frames
+    points the limb vectors are read from (:func:`_limb_points`, then :func:`_arm_shrinkage`)
+    and the five torso frames
     (:func:`_segment_frames`) built from the torso template's points (:func:`_torso_points`);
     ``scratch (50, 3)`` holds the points where they are not ``p`` itself."""
     q = _torso_points(p, t, params, state, variant, scratch[:N_POINTS])
     lu, ru, ll, rl, head = _segment_frames(q, variant, params[P_DEGENERATE], state)
     pl = _limb_points(p, q, t, variant, params, state, scratch[N_POINTS:], ll[0], rl[0])
+    if params[P_ARM_SHRINK] != 0.0 and pl is not p:
+        _arm_shrinkage(pl, t, params, state, lu, ru)
     return pl, lu, ru, ll, rl, head
 
 
