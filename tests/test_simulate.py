@@ -500,7 +500,11 @@ def test_warm_starts_and_clarabel_do_not_change_the_simulation(nao, monkeypatch)
     solve = simulate_module.solve_qp
     monkeypatch.setattr(simulate_module, "solve_qp",
                         lambda qp, **kw: solve(qp, **{**kw, "previous": None}))
+    # The compiled double-support tick's own warm start too.
+    cold_ticks = []
+    monkeypatch.setattr(simulate_module, "warm_start_of", lambda *args: cold_ticks.append(1))
     cold = simulate(nao, mapping, plan, CFG, frame_times=t)
+    assert len(cold_ticks) >= 50      # the double-support ticks, from zero multipliers
     monkeypatch.undo()
     monkeypatch.setattr(balance, "DUAL_MAX_SOLVES", 0)
     monkeypatch.setattr(balance, "RESTART_MAX_SOLVES", 0)
@@ -510,6 +514,58 @@ def test_warm_starts_and_clarabel_do_not_change_the_simulation(nao, monkeypatch)
         assert list(fast.mode) == list(other.mode)
         assert np.abs(fast.q - other.q).max() < 1e-7
         assert np.abs(fast.com_m - other.com_m).max() < 1e-7
+
+
+def _same_bits(a, b) -> None:
+    """Two NamedTuples field by field: arrays byte for byte, the rest equal (their QP and
+    solution fields compared on their own)."""
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        if isinstance(x, np.ndarray):
+            assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+        elif name not in ("qp", "solution", "layout"):
+            assert x == y, name
+
+
+def test_the_compiled_tick_is_the_assembled_one_to_the_last_bit(nao):
+    # Along a run through every mode (double support with the legs imitated and held, the
+    # shift, single support, the landing, the walk), and from a state without a warm start
+    # now and then: at every tick of a mode without a task of its own the compiled tick and
+    # the QP assembled part by part (build_qp, solve_qp, the integration) give the same
+    # problem, solution and state, bit for bit (the same functions in the same order; nothing
+    # may reassociate a sum).
+    import dataclasses
+
+    import imitate_eval.simulate as simulate_module
+
+    mapping, plan, t = _shift_lift_land_walk(nao)
+    plan = dataclasses.replace(plan, leg_imitation=plan.leg_imitation | (t < 0.3))
+    prepared = prepare(nao, mapping, plan, CFG, frame_times=t)
+    loop, context = prepared.start, prepared.context
+    compared = set()
+    for k, tick in enumerate(prepared.ticks):
+        loop = simulate_module.transition(loop, tick, context)
+        mode = loop.mode
+        legs = mode.legs
+        if legs == simulate_module.LEGS_IMITATE and not tick.legs_free:
+            legs = simulate_module.LEGS_HELD
+        # The modes with a task of their own (the shift, the landing) are assembled.
+        compiles = isinstance(mode, simulate_module._CompiledBalance)
+        assert compiles == (mode.tasks(loop, tick, context) == ())
+        for state in ((loop, loop._replace(solution=None)) if k % 7 == 3 else (loop,)
+                      ) if compiles else ():
+            compiled = simulate_module.compiled_support_tick(mode, state, tick, context, legs)
+            assert compiled is not None
+            assembled = simulate_module.assembled_balance(mode, state, tick, context, legs)
+            _same_bits(compiled.solution.qp, assembled.solution.qp)
+            _same_bits(compiled.solution, assembled.solution)
+            _same_bits(compiled, assembled)
+            assert compiled.solution.qp.layout is assembled.solution.qp.layout
+            compared.add((mode.name, legs, state.solution is None))
+        loop, _ = simulate_module.step(loop, tick, context)
+    assert {name for name, _, _ in compared} == {"double", "single", "walking"}
+    assert {legs for _, legs, _ in compared} == {simulate_module.LEGS_IMITATE,
+                                                 simulate_module.LEGS_HELD}
+    assert {cold for _, _, cold in compared} == {True, False}
 
 
 @pytest.mark.slow
@@ -695,15 +751,17 @@ def test_a_failed_projection_is_counted_and_flags_its_frame(nao, monkeypatch):
     # equations): the configuration before it is kept, and the failure is counted once and
     # flags one frame.
     mapping, plan, t = _shift_lift_land_walk(nao)
-    correction = contacts_module.contact_correction
+    projection_step = contacts_module.projection_step
     calls = []
 
     def failing_once(*args):
+        code, largest = projection_step(*args)
+        if code < contacts_module.STEP_CORRECTED:   # no correction in this iteration
+            return code, largest
         calls.append(1)
-        return (contacts_module.CORRECTION_FAILED if len(calls) == 5
-                else correction(*args))
+        return (contacts_module.STEP_FAILED if len(calls) == 5 else code), largest
 
-    monkeypatch.setattr(contacts_module, "contact_correction", failing_once)
+    monkeypatch.setattr(contacts_module, "projection_step", failing_once)
     result = simulate(nao, mapping, plan, CFG, frame_times=t)
     assert len(calls) > 5
     assert result.fallbacks.projection_failures == 1

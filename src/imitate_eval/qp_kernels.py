@@ -625,6 +625,53 @@ def contact_correction(jacobian, error, tolerance, angles, at_upper, at_lower, i
     return CORRECTION_FAILED
 
 
+#: Return codes of :func:`projection_step` (the outcome of one iteration of the projection).
+STEP_CONVERGED, STEP_WITHIN_TRIGGER, STEP_OUT_OF_ITERATIONS, STEP_FAILED = 0, 1, 2, 3
+STEP_CORRECTED, STEP_CORRECTED_RELEASED = 4, 5
+
+
+@njit(cache=True)
+def projection_step(rotation_left, position_left, rotation_right, position_right,
+                    joint_jacobians, com_jacobian, support, fold_column, fold_multiplier,
+                    first_sole, goal_rotations, goal_positions, converged_tol, trigger, last,
+                    equality_tol, q, at_upper, at_lower, inverse_weights, jacobians, error,
+                    minus_dq, placements, corrected_q):
+    """One iteration of the contact projection (``contacts.ContactProjector.project``), after
+    the forward pass at ``q``: the soles' placements (:func:`read_sole_placements` into
+    ``placements``), the pose errors of the held soles (``goal_rotations`` ``(k, 3, 3)``,
+    ``goal_positions`` ``(k, 3)``, the soles ``first_sole .. first_sole + k - 1``;
+    :func:`sole_pose_error` into ``error``), and unless they are below ``converged_tol`` (or
+    ``trigger``), or this is the ``last`` iteration, the correction: the soles' Jacobians
+    (:func:`sole_and_com_jacobians` into ``jacobians`` ``(12, nv)``), the Gauss-Newton step
+    (:func:`contact_correction`, tolerance ``equality_tol (1 + max |error|)``, into
+    ``minus_dq``) and the corrected configuration (``corrected_q = q (-) minus_dq``). The same
+    calls as the projection made one by one, in the same order.
+
+    Returns ``(code, largest)``: one of STEP_* and ``max |error|``.
+    """
+    read_sole_placements(rotation_left, position_left, rotation_right, position_right,
+                         placements)
+    k = goal_positions.shape[0]
+    sole_error = error[:6 * k]
+    largest = sole_pose_error(placements[first_sole:first_sole + k], goal_rotations,
+                              goal_positions, sole_error)
+    if largest < converged_tol:
+        return STEP_CONVERGED, largest
+    if largest < trigger:
+        return STEP_WITHIN_TRIGGER, largest
+    if last:
+        return STEP_OUT_OF_ITERATIONS, largest
+    sole_and_com_jacobians(joint_jacobians, com_jacobian, placements, support, fold_column,
+                           fold_multiplier, False, jacobians)
+    code = contact_correction(jacobians[6 * first_sole:6 * (first_sole + k)], sole_error,
+                              equality_tol * (1.0 + largest), q[7:], at_upper, at_lower,
+                              inverse_weights, minus_dq)
+    if code == CORRECTION_FAILED:
+        return STEP_FAILED, largest
+    integrate_configuration(q, minus_dq, -1.0, corrected_q)
+    return (STEP_CORRECTED_RELEASED if code == CORRECTION_RELEASED else STEP_CORRECTED), largest
+
+
 # ------------------------------------------------------------------------ the simulation loop
 
 
@@ -689,6 +736,59 @@ def point_signed_distance(vertices, normals, offsets, x, y):
     return -nearest
 
 
+@njit(cache=True)
+def support_tick(values, rates, q, gain, leg_rule, arms_held, is_leg, leg_hold, is_arm,
+                 arm_hold, joint_weight, jacobians, placements, com, first_row, swing_side,
+                 normals, offsets, margin, dt, upper_over_dt, lower_over_dt, velocity_limit,
+                 inverse_weights, eq_rhs, lam_start, working_start, max_solves, equality_tol,
+                 feasibility_tol, multiplier_tol, chain, linear, lower, upper, ineq_rows,
+                 ineq_rhs, z, y, lam, working, next_q):
+    """One balancer tick of a mode with no task of its own (double or single support, walking:
+    most ticks of a session), compiled whole: the joints' target velocities
+    (:func:`tick_target_velocity`), the QP that ``balance.build_qp`` assembles from the
+    imitation tasks and the constraints of the soles held (cost ``joint_weight/2 |v_j -
+    target|^2`` plus the base's weight: linear term ``-joint_weight * target`` on the joints, 0
+    on the base; equality rows: the held soles' Jacobians, ``jacobians[first_row:first_row + m]
+    v = eq_rhs``; bounds: :func:`joint_velocity_bounds`; inequality rows: with a sole swinging
+    (``swing_side`` 0 left, 1 right, -1 none) its :func:`ground_row` first, then
+    :func:`com_polygon_rows`), its first solve as ``balance.solve_qp`` makes it
+    (:func:`dual_solve` from ``lam_start`` and ``working_start``, within ``max_solves``), the
+    integration (:func:`integrate_configuration`) and the tick's two tests: whether the COM's
+    projection is outside the polygon (:func:`least_slack` < 0) and whether v moved a sole chain
+    (``max |v[chain]| dt > 1e-7``). The same functions as the assembled path, in the same order,
+    on the same arrays: the same numbers to the last bit.
+
+    Writes the QP's ``linear``, ``lower``, ``upper`` ``(nv,)``, ``ineq_rows`` ``(p, nv)`` and
+    ``ineq_rhs`` ``(p,)``, the solver's ``z``, ``y``, ``lam`` and ``working`` (as
+    :func:`dual_solve`'s) and the integrated ``next_q`` (arrays the caller makes: numba's own
+    arrays cost microseconds each to hand back to Python). Returns ``(code, n_working, solves,
+    outside, moved_chain)``; ``code`` as :func:`dual_solve`'s (DUAL_FAILED: the caller goes on as
+    ``solve_qp`` does, from a restart; ``next_q`` and ``moved_chain`` are then not set).
+    """
+    target = np.empty(values.shape[0])
+    tick_target_velocity(values, rates, q[7:], gain, leg_rule, arms_held, is_leg, leg_hold,
+                         is_arm, arm_hold, target)
+    linear[:] = 0.0
+    scaled_into(linear, 6, target, -joint_weight)
+    joint_velocity_bounds(q, dt, upper_over_dt, lower_over_dt, velocity_limit, lower, upper)
+    row = 0
+    if swing_side >= 0:
+        ground_row(jacobians, placements, swing_side, dt, ineq_rows[:1], ineq_rhs[:1])
+        row = 1
+    com_polygon_rows(normals, offsets, com, jacobians, margin, dt, ineq_rows[row:],
+                     ineq_rhs[row:])
+    outside = least_slack(normals, offsets, com) < 0.0
+    code, n_working, solves = dual_solve(
+        jacobians[first_row:first_row + eq_rhs.shape[0]], eq_rhs, ineq_rows, ineq_rhs,
+        inverse_weights, lower, upper, linear, lam_start, working_start, equality_tol,
+        max_solves, feasibility_tol, multiplier_tol, z, y, lam, working)
+    moved_chain = False
+    if code != DUAL_FAILED:
+        integrate_configuration(q, z, dt, next_q)
+        moved_chain = largest_magnitude(z, chain) * dt > 1e-7
+    return code, n_working, solves, outside, moved_chain
+
+
 # ------------------------------------------------------------------------------- warming up
 
 _warm = False
@@ -749,4 +849,19 @@ def warm_up() -> None:
     beyond_limits(zeros(nq), zeros(n), ones(n))
     square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     point_signed_distance(square, square, zeros(4), 0.5, 0.5)
+    for first_row, swing, p in ((0, -1, 4), (6, 0, 5)):
+        support_tick(zeros(n), zeros(n), q, 1.0, 0, False, mask, zeros(n), mask, zeros(n), 1.0,
+                     zeros((15, nv)), placements, zeros(3), first_row, swing, square, zeros(4),
+                     0.01, 0.02, zeros(n), zeros(n), ones(n), readonly(ones(nv)),
+                     readonly(zeros(12 - first_row)), zeros(12 - first_row),
+                     zeros(0, dtype=np.int64), 1, 1e-9, 1e-10, 1e-9, zeros(1, dtype=np.intp),
+                     zeros(nv), zeros(nv), zeros(nv), zeros((p, nv)), zeros(p), zeros(nv),
+                     zeros(nv), zeros(12 - first_row + p), zeros(p, dtype=np.int64), zeros(nq))
+    for first, k in ((0, 2), (1, 1)):
+        projection_step(rotation, zeros(3), rotation, zeros(3),
+                        np.asfortranarray(zeros((6, nv))), np.asfortranarray(zeros((3, nv))),
+                        zeros((2, nv), dtype=np.bool_), zeros(nv, dtype=np.int64), ones(nv),
+                        first, np.tile(np.eye(3), (k, 1, 1)), zeros((k, 3)), 1e-7, 1e-5,
+                        False, 1e-9, q, ones(n), -ones(n), ones(nv), zeros((12, nv)),
+                        zeros(12), zeros(nv), zeros((2, 4, 4)), zeros(nq))
     _warm = True

@@ -62,18 +62,26 @@ from typing import TYPE_CHECKING, ClassVar, NamedTuple, Protocol
 import numpy as np
 import pinocchio
 
+from . import balance
 from .balance import (
     PATHS,
+    BalanceQP,
     BalanceStep,
     SupportPolygon,
     build_qp,
+    qp_layout,
     sole_corners_world,
     solve_qp,
+    structured_step,
     support_polygon,
+    warm_start_of,
 )
 from .balance_tasks import (
+    ComInPolygon,
     ComVelocityTask,
+    GroundClearance,
     JointLimits,
+    SoleContacts,
     SoleTwistTask,
     imitation_tasks,
     support_constraints,
@@ -83,10 +91,12 @@ from .contacts import ContactProjector, ContactSet, Projection, ProjectionOutcom
 from .errors import SessionInputError
 from .kinematics import SIDES, Kinematics, KinematicsEvaluator
 from .qp_kernels import (
+    DUAL_FAILED,
     integrate_configuration,
     largest_magnitude,
     least_slack,
     point_signed_distance,
+    support_tick,
     tick_target_velocity,
     warm_up,
 )
@@ -384,6 +394,9 @@ class LoopContext:
     #: Where each sole belongs relative to the other, in the other's frame (the landing).
     home_offset: dict[str, np.ndarray]
     walk_rows: list
+    #: The imitation tasks alone (a mode with no task of its own), for their layout's key
+    #: (targets not read).
+    joint_tasks: tuple = ()
 
     def contact_set(self, anchors) -> ContactSet:
         return ContactSet.of(self.robot, self.cfg.support_polygon, anchors)
@@ -398,7 +411,10 @@ class LoopContext:
 class ModeState(Protocol):
     """A mode of the loop (the classes below): the output ``name`` of its frames, how the legs
     and arms are driven, its transitions (``next``: the new :class:`LoopState`, or the one
-    given when nothing changes) and the QP tasks it adds to the joints' targets."""
+    given when nothing changes) and the QP tasks it adds to the joints' targets. A mode may
+    also have ``balance(loop, tick, context, legs) -> Balanced``, its own balancer step (the
+    compiled tick of the modes below without a task of their own); without one, the step is
+    assembled from its tasks (:func:`assembled_balance`)."""
 
     name: ClassVar[str]
     legs: ClassVar[int]
@@ -474,8 +490,43 @@ def _with_contacts(loop: LoopState, contacts: ContactSet, context: LoopContext,
 LEGS_IMITATE, LEGS_FOR_TASKS, LEGS_HELD = 0, 1, 2
 
 
+class Balanced(NamedTuple):
+    """One tick's balancer step (a mode's ``balance``): the QP's solution, the configuration
+    its velocity integrates to over one period, whether the COM's projection was outside the
+    support polygon, and whether the velocity moved a sole chain."""
+
+    solution: BalanceStep
+    next_q: np.ndarray
+    outside: bool
+    moved_chain: bool
+
+
+class _AssembledBalance:
+    """A mode whose balancer step is assembled from its parts: the joints' targets and the
+    mode's :meth:`tasks`, the contacts' constraints (:func:`~imitate_eval.balance.build_qp`),
+    then solved (:func:`~imitate_eval.balance.solve_qp`)."""
+
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced:
+        return assembled_balance(self, loop, tick, context, legs)
+
+
+class _CompiledBalance(_AssembledBalance):
+    """A mode with no task of its own (its ``tasks`` are none): its balancer step runs as one
+    compiled tick (:func:`compiled_support_tick`), assembled where the mode has tasks after
+    all (a subclass may add some) or the contacts' constraints are not those the kernel
+    writes."""
+
+    def balance(self, loop: LoopState, tick: Tick, context: LoopContext, legs: int
+                ) -> Balanced:
+        balanced = None if self.tasks(loop, tick, context) else compiled_support_tick(
+            self, loop, tick, context, legs)
+        return assembled_balance(self, loop, tick, context, legs) if balanced is None \
+            else balanced
+
+
 @dataclass(frozen=True)
-class DoubleSupport:
+class DoubleSupport(_CompiledBalance):
     """Both soles fixed; the robot imitates (its legs where the plan allows)."""
 
     name: ClassVar[str] = "double"
@@ -495,7 +546,7 @@ class DoubleSupport:
 
 
 @dataclass(frozen=True, eq=False)
-class ShiftingCom:
+class ShiftingCom(_AssembledBalance):
     """Double -> single (paper 4.2): both soles fixed, a COM task moves the COM towards the
     centre of the support foot; the other foot is released once the COM is there, or has
     stopped (joint limits) safely inside the support foot."""
@@ -542,7 +593,7 @@ class ShiftingCom:
 
 
 @dataclass(frozen=True)
-class SingleSupport:
+class SingleSupport(_CompiledBalance):
     """One sole fixed (``side``), the other leg free; the COM stays inside that foot."""
 
     side: str
@@ -560,7 +611,7 @@ class SingleSupport:
         return ()
 
 
-class _Landing:
+class _Landing(_AssembledBalance):
     """Single -> double (paper 4.4), the part both phases share: the swing-sole task and the
     way back to single support when the same foot is asked for again."""
 
@@ -632,7 +683,7 @@ class LoweringSwingFoot(_Landing):
 
 
 @dataclass(frozen=True)
-class Walking:
+class Walking(_CompiledBalance):
     """Double -> walking (paper 4.3): the arms hold the posture they had just before, the legs
     their targets; the planned steps move the whole robot (base and both sole anchors)
     kinematically. A walk asked on one foot starts after the landing and takes every step."""
@@ -698,6 +749,141 @@ class TickOutput(NamedTuple):
     fallbacks: int
 
 
+def _joint_target_velocity(loop: LoopState, tick: Tick, context: LoopContext, legs: int,
+                           arms_held: bool) -> np.ndarray:
+    """``(n_joints,)`` target velocity = d/dt target + gain (target - q), the legs by ``legs``
+    (a ``LEGS_*`` rule) and the arms held with ``arms_held``."""
+    target_velocity = np.empty(context.leg_mask.shape[0])
+    tick_target_velocity(tick.target_rad, tick.target_rate, loop.q[7:],
+                         context.cfg.feedback_gain_per_s, legs, arms_held, context.leg_mask,
+                         loop.leg_hold, context.arm_mask, loop.arm_hold, target_velocity)
+    return target_velocity
+
+
+def assembled_balance(mode: ModeState, loop: LoopState, tick: Tick, context: LoopContext,
+                      legs: int) -> Balanced:
+    """The balancer step of ``mode`` from its parts: its tasks beside the joints' targets, the
+    contacts' constraints, built (:func:`~imitate_eval.balance.build_qp`) and solved
+    (:func:`~imitate_eval.balance.solve_qp`), then integrated over one period."""
+    cfg, kinematics = context.cfg, loop.kinematics
+    target_velocity = _joint_target_velocity(loop, tick, context, legs, mode.arms_held)
+    tasks = imitation_tasks(target_velocity, cfg.base_weight, *mode.tasks(loop, tick, context))
+    qp = build_qp(kinematics, tasks, loop.constraints)
+    polygon = loop.contacts.polygon
+    # Inside iff every half-plane holds (exact; the distance itself is computed at the end).
+    outside = least_slack(polygon.normals, polygon.offsets_m, kinematics.com_m) < 0.0
+    solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+    return _integrated(loop.q, solution, outside, context)
+
+
+def _integrated(q: np.ndarray, solution: BalanceStep, outside: bool, context: LoopContext
+                ) -> Balanced:
+    v, dt = solution.v, context.cfg.dt_s
+    # Sole drift is second order in the chain's motion, ~(|v_chain| dt)^2 * leg length:
+    # below 1e-14 m when |v_chain| dt < 1e-7; then only the kinematics are updated.
+    moved_chain = largest_magnitude(v, context.chain) * dt > 1e-7
+    next_q = np.empty_like(q)
+    integrate_configuration(q, v, dt, next_q)
+    return Balanced(solution, next_q, outside, moved_chain)
+
+
+_NO_WORKING = np.zeros(0, dtype=np.int64)
+
+
+class _SupportTickPlan(NamedTuple):
+    """What :func:`compiled_support_tick` reads of a constraints tuple: its QP's layout, the
+    parts, the first row of the held soles' Jacobians and the swinging sole (-1: none)."""
+
+    layout: object
+    contact_rows: SoleContacts
+    limits: JointLimits
+    com_rows: ComInPolygon
+    first_row: int
+    swing_side: int
+
+
+def _support_tick_plan(constraints: tuple, nv: int, context: LoopContext
+                       ) -> _SupportTickPlan | None:
+    """The plan of a constraints tuple the kernel writes (the held soles, the joint limits,
+    the ground under a swinging sole, the COM in the polygon, in that order, one period
+    throughout), or None."""
+    if len(constraints) == 3:
+        (contact_rows, limits, com_rows), swing = constraints, None
+    elif len(constraints) == 4:
+        contact_rows, limits, swing, com_rows = constraints
+        if not isinstance(swing, GroundClearance) or swing.dt_s != limits.dt_s:
+            return None
+    else:
+        return None
+    if not (isinstance(contact_rows, SoleContacts) and isinstance(limits, JointLimits)
+            and isinstance(com_rows, ComInPolygon) and com_rows.dt_s == limits.dt_s
+            == context.cfg.dt_s):
+        return None
+    layout = qp_layout(nv, context.joint_tasks, constraints)
+    if layout.inverse_weights is None or layout.size != nv:
+        return None
+    return _SupportTickPlan(layout, contact_rows, limits, com_rows,
+                            6 * SIDES.index(contact_rows.sides[0]),
+                            -1 if swing is None else SIDES.index(swing.side))
+
+
+#: The constraints of the last compiled tick and their plan: a state keeps its constraints
+#: tuple until its contacts change, so the plan is made once per change (one reference swap:
+#: safe across threads).
+_LAST_SUPPORT_TICK_PLAN: tuple = ((), 0, None)
+
+
+def compiled_support_tick(mode: ModeState, loop: LoopState, tick: Tick, context: LoopContext,
+                          legs: int) -> Balanced | None:
+    """The balancer step of a mode with no task of its own as one compiled tick
+    (:func:`~imitate_eval.qp_kernels.support_tick`): the same QP as :func:`assembled_balance`
+    builds from the imitation tasks and the soles' constraints, its first solve, the
+    integration; only a solve that does not settle goes on in Python
+    (:func:`~imitate_eval.balance.solve_qp`, from its restart). None where the constraints are
+    not those the kernel writes (then the step is assembled)."""
+    global _LAST_SUPPORT_TICK_PLAN
+    constraints, kinematics = loop.constraints, loop.kinematics
+    nv = kinematics.jacobians.shape[1]
+    last, last_nv, plan = _LAST_SUPPORT_TICK_PLAN
+    if constraints is not last or last_nv != nv:
+        plan = _support_tick_plan(constraints, nv, context)
+        _LAST_SUPPORT_TICK_PLAN = (constraints, nv, plan)
+    if plan is None:
+        return None
+    layout, contact_rows, limits, com_rows, first_row, swing_side = plan
+    cfg = context.cfg
+    eq_rows, eq_rhs = contact_rows.rows(kinematics)
+    polygon = com_rows.polygon
+    n_eq = eq_rhs.shape[0]
+    p = polygon.offsets_m.shape[0] + (swing_side >= 0)
+    start = warm_start_of(n_eq, p, loop.solution)
+    # The budgets and tolerances as solve_qp reads them (at the call).
+    if start is None:
+        lam_start, working_start, budget = np.zeros(n_eq), _NO_WORKING, \
+            balance.RESTART_MAX_SOLVES
+    else:
+        (lam_start, working_start), budget = start, balance.DUAL_MAX_SOLVES
+    linear, lower, upper, z, y = np.empty(nv), np.empty(nv), np.empty(nv), np.empty(nv), \
+        np.empty(nv)
+    ineq_rows, ineq_rhs = np.empty((p, nv)), np.empty(p)
+    lam, working, next_q = np.empty(n_eq + p), np.empty(p, dtype=np.int64), np.empty_like(loop.q)
+    code, n_working, solves, outside, moved_chain = support_tick(
+        tick.target_rad, tick.target_rate, loop.q, cfg.feedback_gain_per_s, legs,
+        mode.arms_held, context.leg_mask, loop.leg_hold, context.arm_mask, loop.arm_hold,
+        context.joint_tasks[0].weight, kinematics.jacobians, kinematics.sole_placements,
+        kinematics.com_m, first_row, swing_side, polygon.normals, polygon.offsets_m,
+        com_rows.margin_m, cfg.dt_s, limits.upper_over_dt, limits.lower_over_dt,
+        limits.velocity_limit_rad_s, layout.inverse_weights, eq_rhs, lam_start, working_start,
+        budget, balance.EQUALITY_TOL, balance.FEASIBILITY_TOL, balance.MULTIPLIER_TOL,
+        context.chain, linear, lower, upper, ineq_rows, ineq_rhs, z, y, lam, working, next_q)
+    qp = BalanceQP(layout, linear, eq_rows, eq_rhs, ineq_rows, ineq_rhs, lower, upper)
+    if code == DUAL_FAILED:
+        solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+        return _integrated(loop.q, solution, outside, context)
+    return Balanced(structured_step(qp, code, z, y, lam, working, n_working, solves), next_q,
+                    outside, moved_chain)
+
+
 def step(loop: LoopState, tick: Tick, context: LoopContext) -> tuple[LoopState, TickOutput]:
     """One balancer tick: the mode transition, the QP of the mode's tasks and the contacts'
     constraints, its solution, the integration, the walk and the contact projection."""
@@ -706,35 +892,22 @@ def step(loop: LoopState, tick: Tick, context: LoopContext) -> tuple[LoopState, 
     mode = loop.mode
     q, kinematics = loop.q, loop.kinematics
 
-    # Targets: target velocity = d/dt target + gain (target - q). The legs do only what the
-    # COM shift or the landing needs, or hold their pose (not imitated, or walking), or follow
-    # the targets (which then become the pose held).
+    # The legs do only what the COM shift or the landing needs, or hold their pose (not
+    # imitated, or walking), or follow the targets (which then become the pose held).
     legs = mode.legs
     if legs == LEGS_IMITATE and not tick.legs_free:
         legs = LEGS_HELD
-    target_velocity = np.empty(context.leg_mask.shape[0])
-    tick_target_velocity(tick.target_rad, tick.target_rate, q[7:], cfg.feedback_gain_per_s,
-                         legs, mode.arms_held, context.leg_mask, loop.leg_hold, context.arm_mask,
-                         loop.arm_hold, target_velocity)
     leg_hold = tick.target_rad if legs == LEGS_IMITATE else loop.leg_hold
-
-    tasks = imitation_tasks(target_velocity, cfg.base_weight, *mode.tasks(loop, tick, context))
-    qp = build_qp(kinematics, tasks, loop.constraints)
-    polygon = loop.contacts.polygon
-    # Inside iff every half-plane holds (exact; the distance itself is computed at the end).
-    outside = least_slack(polygon.normals, polygon.offsets_m, kinematics.com_m) < 0.0
-    solution = solve_qp(qp, frame=tick.frame, time_s=tick.time_s, previous=loop.solution)
+    own_balance = getattr(mode, "balance", None)
+    solution, next_q, outside, moved_chain = (
+        assembled_balance(mode, loop, tick, context, legs) if own_balance is None
+        else own_balance(loop, tick, context, legs))
     fallbacks = loop.fallbacks
     if solution.clarabel_status and solution.clarabel_status != "Solved":
         fallbacks |= Fallback.CLARABEL_NOT_SOLVED
     v = solution.v
-    # Sole drift is second order in the chain's motion, ~(|v_chain| dt)^2 * leg length:
-    # below 1e-14 m when |v_chain| dt < 1e-7; then only the kinematics are updated.
-    moved_chain = largest_magnitude(v, context.chain) * cfg.dt_s > 1e-7
 
-    # Integrate, walk, hold the soles.
-    next_q = np.empty_like(q)
-    integrate_configuration(q, v, cfg.dt_s, next_q)
+    # Walk, hold the soles.
     contacts, constraints, walk, ground = loop.contacts, loop.constraints, loop.walk, loop.ground
     if isinstance(mode, Walking):       # the walk's ground motion
         walk, ground, moves = walk_advance(walk, context.walk_rows, tick.time_s, cfg.dt_s,
@@ -1106,7 +1279,8 @@ def _loop_context(robot: Robot, cfg: BalanceConfig, plan: ModePlan | None,
         robot=robot, cfg=cfg, evaluator=evaluator, projector=projector,
         joint_limits=JointLimits.of(robot, cfg.dt_s),
         leg_mask=legs, arm_mask=arms, chain=np.flatnonzero(chain), home_offset=home_offset,
-        walk_rows=_walk_rows(None if plan is None else plan.steps))
+        walk_rows=_walk_rows(None if plan is None else plan.steps),
+        joint_tasks=imitation_tasks(np.zeros(len(names)), cfg.base_weight))
 
 
 def _ticks(times: np.ndarray, targets: np.ndarray, plan_arrays, frame_numbers: np.ndarray,
