@@ -499,14 +499,18 @@ def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw, axes):
          iJb[4] + iJw[4] - 2.0 * M[4], iJb[5] + iJw[5] - M[5] - M[7],
          iJb[6] + iJw[6] - M[6] - M[2], iJb[7] + iJw[7] - M[7] - M[5],
          iJb[8] + iJw[8] - 2.0 * M[8])
-    # Per axis of the torso's own frame B (rows): diag(B C B^T).
-    out = [0.0, 0.0, 0.0]
-    for i in range(3):
-        b = axes[i]
-        cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
-              C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
-        out[i] = _dot(b, cb)
-    return (out[0], out[1], out[2])
+    # Per axis of the torso's own frame B (rows): diag(B C B^T) (a tuple: a list would be
+    # allocated in every frame).
+    return (_quadratic_form(C, axes[0]), _quadratic_form(C, axes[1]),
+            _quadratic_form(C, axes[2]))
+
+
+@_compiled(inline="always")
+def _quadratic_form(C, b):
+    """``b^T C b`` of the row-major 9-tuple ``C``."""
+    cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
+          C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
+    return _dot(b, cb)
 
 
 @_compiled(inline="always")
@@ -533,24 +537,30 @@ def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2, axes):
     bend_t = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
                                         R_b[7], R_b[8])))
     bend = (_dot(axes[0], bend_t), _dot(axes[1], bend_t), _dot(axes[2], bend_t))
-    shrunk = [0.0, 0.0, 0.0]
-    full = True
-    for i in range(3):
-        d = bend[i] - stats[i]
-        stats[i] += alpha * d
-        stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
-        c = noise[i] * sigma2
-        s = max(stats[3 + i] - c, 0.0)
-        w = s / (s + c) if c > 0.0 else 1.0
-        if w < 1.0:
-            full = False
-        shrunk[i] = stats[i] + w * (bend[i] - stats[i])
-    if full:
+    # Per axis (a tuple, not a list: nothing allocated in a frame).
+    s0, w0 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 0)
+    s1, w1 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 1)
+    s2, w2 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 2)
+    shrunk = (s0, s1, s2)
+    if not (w0 < 1.0 or w1 < 1.0 or w2 < 1.0):
         return (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6], R_b[7], R_b[8])
     back = _add(_add(_mul(axes[0], shrunk[0]), _mul(axes[1], shrunk[1])),
                 _mul(axes[2], shrunk[2]))
     return _mat3((R_w[0], R_w[1], R_w[2], R_w[3], R_w[4], R_w[5], R_w[6], R_w[7], R_w[8]),
                  _exp_rotation(back))
+
+
+@_compiled(inline="always")
+def _shrunk_axis(bend, noise, stats, alpha, sigma2, i):
+    """One axis of :func:`_shrunk_rotation`: the running mean and variance updated, then
+    ``(shrunk bend, its weight)``."""
+    d = bend[i] - stats[i]
+    stats[i] += alpha * d
+    stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
+    c = noise[i] * sigma2
+    s = max(stats[3 + i] - c, 0.0)
+    w = s / (s + c) if c > 0.0 else 1.0
+    return stats[i] + w * (bend[i] - stats[i]), w
 
 
 @_compiled(inline="always")
@@ -1165,7 +1175,7 @@ def unpack_context(floats, ints, n_slots):
     o = _I_HEADER
     canon = ints[o:o + columns]
     kind = ints[o + columns:o + 2 * columns]
-    periodic = ints[o + 2 * columns:o + 3 * columns] != 0
+    periodic = ints[o + 2 * columns:o + 3 * columns]      # 0/1 (a comparison would allocate)
     o += 3 * columns
     link_a = ints[o:o + n_links]
     link_b = ints[o + n_links:o + 2 * n_links]
