@@ -241,7 +241,7 @@ def _bend_sign_and_axis(u, w, flex):
     return bend, _scale(n, flex / length), length / (_norm(u) * _norm(w))
 
 
-@_compiled()
+@_compiled(inline="always")
 def _set(angles, weights, slot, value, weight):
     if slot >= 0:
         angles[slot] = value

@@ -875,7 +875,7 @@ def _segment_frames(q, variant, ds, state):
     return f, f, f, f, f
 
 
-@_compiled()
+@_compiled(inline="always")
 def _write_frame(frames_out, slot, frame):
     for j in range(3):
         for i in range(3):
@@ -1060,6 +1060,25 @@ def initial_target_state(n_links: int, initial_targets: np.ndarray) -> np.ndarra
     return state
 
 
+#: Where ``sin(angle - limit)`` is this far from 0 its sign decides ``angle > limit`` (its
+#: rounding error is about 1e-16); nearer, atan2 decides.
+_TURN_MARGIN = 1e-9
+
+
+@_compiled(inline="always")
+def _turned_more(sine, cosine, limit, cos_limit, sin_limit):
+    """``atan2(sine, cosine) > limit`` (``sine >= 0``, unit vectors' sine and cosine, ``limit``
+    in [0, pi]) mostly without the arc tangent: the sign of ``sin(angle - limit)``, which is
+    positive exactly where the angle (in [0, pi]) exceeds the limit. Within
+    :data:`_TURN_MARGIN` of 0 the arc tangent itself decides, so the answer is atan2's."""
+    d = sine * cos_limit - cosine * sin_limit
+    if d > _TURN_MARGIN:
+        return True
+    if d < -_TURN_MARGIN:
+        return False
+    return math.atan2(sine, cosine) > limit
+
+
 @_compiled()
 def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, upper, kind,
                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
@@ -1098,6 +1117,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
     n_links = len(link_a)
     # Which links turned fast, as bits (a frame allocates nothing); more than 64 links: none.
     fast = 0
+    cos_turn, sin_turn = math.cos(turn_rad), math.sin(turn_rad)
     for li in range(n_links):
         v = _sub(_v(p, link_b[li]), _v(p, link_a[li]))
         length = _norm(v)
@@ -1105,9 +1125,10 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
             continue
         u = _mul(v, 1.0 / length)
         base = T_LINKS + 4 * li
-        if tstate[base + 3] != 0.0:
+        if tstate[base + 3] != 0.0 and li < 64:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            if li < 64 and math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad:
+            if _turned_more(_norm(_cross(u, before)), _dot(u, before), turn_rad, cos_turn,
+                            sin_turn):
                 fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
@@ -1239,7 +1260,7 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     return True
 
 
-@_compiled()
+@_compiled(inline="always")
 def frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
                   periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
                   out, limited, held):
