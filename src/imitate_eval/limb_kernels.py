@@ -248,7 +248,7 @@ def _set(angles, weights, slot, value, weight):
         weights[slot] = weight
 
 
-@_compiled()
+@_compiled(inline="always")
 def _limb(p, parent, row, block, params, state, angles, weights, frames_out):
     """The angles of one limb into ``angles``/``weights``; its first link's frame (the frame
     after the pair that points it) into ``frames_out``."""
@@ -412,7 +412,7 @@ def _mean_lower(ll, rl):
     return (x, _cross(z, x), z)
 
 
-@_compiled()
+@_compiled(inline="always")
 def _waist(row, head, lower, state, angles, weights):
     count = int(row[W_COUNT])
     if count == 0:

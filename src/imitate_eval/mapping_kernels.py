@@ -573,7 +573,7 @@ def _put_fitted(q, body, T, cP, cT, R):
 # --------------------------------------------------------------------------------------------
 # One frame
 
-@_compiled()
+@_compiled(inline="always")
 def _torso_points(p, t, params, state, variant, q):
     """The points the torso frames are built from, into ``q (25, 3)``: the segmented torso's
     fitted torso points where the template runs, the measured points elsewhere. Returns
@@ -731,7 +731,7 @@ def _leg_plane(hip, knee, ankle, x):
     return _sub(knee, _mul(n, _dot(n, rk))), _sub(ankle, _mul(n, _dot(n, ra)))
 
 
-@_compiled()
+@_compiled(inline="always")
 def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
     """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
     each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
@@ -833,7 +833,7 @@ def _single_frame(q, ds):
                         _sub(_v(q, SHOULDER[0]), _v(q, SHOULDER[1])), 1.0, ds)
 
 
-@_compiled()
+@_compiled(inline="always")
 def _segment_frames(q, variant, ds, state):
     """The five torso frames (left/right upper, left/right lower, head) of a variant."""
     if variant == SEGMENTED:
