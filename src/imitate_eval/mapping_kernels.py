@@ -266,7 +266,7 @@ def _polar_rotation(m, R):
     return True
 
 
-@_compiled()
+@_compiled(inline="always")
 def _fit(p, body, T, use, R):
     """Fit rotation ``R`` (in place) and the centroids: ``p_i - cP ~ R (T_i - cT)`` over the
     points whose bits are set in ``use`` (least squares: the rotation nearest the
@@ -371,7 +371,7 @@ def _template_fit(p, body, outlier_m, st):
     return ok, use, cP, cT, ss
 
 
-@_compiled()
+@_compiled(inline="always")
 def _template_update(p, body, t, tau_s, st, fitted, use, cP):
     """The template's shape follows the fitted body slowly: a running mean at first, then an
     exponential memory of ``tau_s``; it starts from the first frame with every point."""
