@@ -1079,7 +1079,7 @@ def _turned_more(sine, cosine, limit, cos_limit, sin_limit):
     return math.atan2(sine, cosine) > limit
 
 
-@_compiled()
+@_compiled(inline="always")
 def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, upper, kind,
                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
                  human_out, target_out, limited_out, held_out):
