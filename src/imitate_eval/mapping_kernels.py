@@ -1136,7 +1136,8 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         j = canon[c]
         allow = first or kind[c] == KIND_HAND
         if not allow and not (kind[c] == KIND_HEAD and use_face):
-            for li in joint_links[j]:
+            for m in range(joint_links.shape[1]):     # by index: a row view costs refcounts
+                li = joint_links[j, m]
                 if li >= 0 and li < 64 and (fast >> li) & 1:
                     allow = True
         h, target, limited = next_target(sign[c] * angles[j] + offset[c], previous_targets[c],
