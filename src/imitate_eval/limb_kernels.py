@@ -474,7 +474,6 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out, 
         angles[i] = 0.0
         weights[i] = 1.0
     pl, lu, ru, ll, rl, head = mk.step_points(p, t, variant, params, state, scratch)
-    ds = params[P_DEGENERATE]
     _write_frame(frames_out, 0, lu)
     _write_frame(frames_out, 1, ru)
     _write_frame(frames_out, 2, ll)
@@ -484,6 +483,13 @@ def robot_step(p, t, variant, params, spec, state, angles, weights, frames_out, 
     for block in range(4):
         _limb(pl, parents[block], spec[block], block, params, state, angles, weights,
               frames_out)
+    _head_and_waist(p, spec, head, ll, rl, params, state, angles, weights)
+
+
+@_compiled(inline="always")
+def _head_and_waist(p, spec, head, ll, rl, params, state, angles, weights):
+    """The head pitch and the waist of :func:`robot_step`, then the angles kept as the last."""
+    ds = params[P_DEGENERATE]
     # Head pitch from Neck->Head in the head frame, by projection about the pitch axis (NAO's
     # convention: forward tilt positive; the robot column's sign turns it into the robot's).
     hrow = spec[BLOCK_HEAD]
@@ -549,10 +555,29 @@ def robot_frame_step(points, t, joint_state, hand_state, face, floats, ints, out
     ``hand_state`` and ``face`` may each be None (``mapping_kernels.frame_step``). Returns
     False (and computes nothing) where ``points`` is not ``(25, 3)`` or ``out`` has not one
     value per target."""
-    variant, columns, n_links = ints[0], ints[1], ints[2]
+    variant, columns = ints[0], ints[1]
     if (points.shape[0] != mk.N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
             or (joint_state is not None and joint_state.shape[0] != mk.N_POINTS)):
         return False
+    (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
+     turn_rad, sign, offset, lower, upper, spec, state, tstate, angles, weights, frames, human,
+     scratch, o) = unpack_robot_context(floats, ints)
+    p = mk.usable_points(points, joint_state, ints[4] != 0,
+                         floats[o:o + 3 * mk.N_POINTS].reshape(mk.N_POINTS, 3))
+    robot_step(p, t, variant, params, spec, state, angles, weights, frames, scratch)
+    mk.frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
+                     periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
+                     out, limited, held)
+    return True
+
+
+@_compiled(inline="always")
+def unpack_robot_context(floats, ints):
+    """Views of a per-frame context (:func:`pack_robot_context`): those of
+    ``mapping_kernels.unpack_context``, then the robot's spec, the step's and the targets'
+    state, the angle, weight, frame, human-angle and point scratch, and the offset in
+    ``floats`` of the usable points' buffer."""
+    columns, n_links = ints[1], ints[2]
     (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
      turn_rad, sign, offset, lower, upper, o) = mk.unpack_context(floats, ints, N_ROLES)
     spec = floats[o:o + N_BLOCKS * SPEC_WIDTH].reshape(N_BLOCKS, SPEC_WIDTH)
@@ -571,10 +596,6 @@ def robot_frame_step(points, t, joint_state, hand_state, face, floats, ints, out
     o += columns
     scratch = floats[o:o + 6 * mk.N_POINTS].reshape(2 * mk.N_POINTS, 3)
     o += 6 * mk.N_POINTS
-    p = mk.usable_points(points, joint_state, ints[4] != 0,
-                         floats[o:o + 3 * mk.N_POINTS].reshape(mk.N_POINTS, 3))
-    robot_step(p, t, variant, params, spec, state, angles, weights, frames, scratch)
-    mk.frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
-                     periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
-                     out, limited, held)
-    return True
+    return (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params,
+            max_jump, turn_rad, sign, offset, lower, upper, spec, state, tstate, angles,
+            weights, frames, human, scratch, o)
