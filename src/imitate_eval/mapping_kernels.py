@@ -273,7 +273,7 @@ def _polar_rotation(m, R):
     return True
 
 
-@_compiled()
+@_compiled(inline="always")
 def _fit(p, body, T, use, R):
     """Fit rotation ``R`` (in place) and the centroids: ``p_i - cP ~ R (T_i - cT)`` over the
     points whose bits are set in ``use`` (least squares: the rotation nearest the
@@ -378,7 +378,7 @@ def _template_fit(p, body, outlier_m, st):
     return ok, use, cP, cT, ss
 
 
-@_compiled()
+@_compiled(inline="always")
 def _template_update(p, body, t, tau_s, st, fitted, use, cP):
     """The template's shape follows the fitted body slowly: a running mean at first, then an
     exponential memory of ``tau_s``; it starts from the first frame with every point."""
@@ -506,14 +506,18 @@ def _bend_noise(Tb, kb, use_b, cTb, Tw, use_w, cTw, in_whole, iJb, iJw, axes):
          iJb[4] + iJw[4] - 2.0 * M[4], iJb[5] + iJw[5] - M[5] - M[7],
          iJb[6] + iJw[6] - M[6] - M[2], iJb[7] + iJw[7] - M[7] - M[5],
          iJb[8] + iJw[8] - 2.0 * M[8])
-    # Per axis of the torso's own frame B (rows): diag(B C B^T).
-    out = [0.0, 0.0, 0.0]
-    for i in range(3):
-        b = axes[i]
-        cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
-              C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
-        out[i] = _dot(b, cb)
-    return (out[0], out[1], out[2])
+    # Per axis of the torso's own frame B (rows): diag(B C B^T) (a tuple: a list would be
+    # allocated in every frame).
+    return (_quadratic_form(C, axes[0]), _quadratic_form(C, axes[1]),
+            _quadratic_form(C, axes[2]))
+
+
+@_compiled(inline="always")
+def _quadratic_form(C, b):
+    """``b^T C b`` of the row-major 9-tuple ``C``."""
+    cb = (C[0] * b[0] + C[1] * b[1] + C[2] * b[2], C[3] * b[0] + C[4] * b[1] + C[5] * b[2],
+          C[6] * b[0] + C[7] * b[1] + C[8] * b[2])
+    return _dot(b, cb)
 
 
 @_compiled(inline="always")
@@ -540,24 +544,30 @@ def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2, axes):
     bend_t = _log_rotation(_mat3(R_wt, (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6],
                                         R_b[7], R_b[8])))
     bend = (_dot(axes[0], bend_t), _dot(axes[1], bend_t), _dot(axes[2], bend_t))
-    shrunk = [0.0, 0.0, 0.0]
-    full = True
-    for i in range(3):
-        d = bend[i] - stats[i]
-        stats[i] += alpha * d
-        stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
-        c = noise[i] * sigma2
-        s = max(stats[3 + i] - c, 0.0)
-        w = s / (s + c) if c > 0.0 else 1.0
-        if w < 1.0:
-            full = False
-        shrunk[i] = stats[i] + w * (bend[i] - stats[i])
-    if full:
+    # Per axis (a tuple, not a list: nothing allocated in a frame).
+    s0, w0 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 0)
+    s1, w1 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 1)
+    s2, w2 = _shrunk_axis(bend, noise, stats, alpha, sigma2, 2)
+    shrunk = (s0, s1, s2)
+    if not (w0 < 1.0 or w1 < 1.0 or w2 < 1.0):
         return (R_b[0], R_b[1], R_b[2], R_b[3], R_b[4], R_b[5], R_b[6], R_b[7], R_b[8])
     back = _add(_add(_mul(axes[0], shrunk[0]), _mul(axes[1], shrunk[1])),
                 _mul(axes[2], shrunk[2]))
     return _mat3((R_w[0], R_w[1], R_w[2], R_w[3], R_w[4], R_w[5], R_w[6], R_w[7], R_w[8]),
                  _exp_rotation(back))
+
+
+@_compiled(inline="always")
+def _shrunk_axis(bend, noise, stats, alpha, sigma2, i):
+    """One axis of :func:`_shrunk_rotation`: the running mean and variance updated, then
+    ``(shrunk bend, its weight)``."""
+    d = bend[i] - stats[i]
+    stats[i] += alpha * d
+    stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
+    c = noise[i] * sigma2
+    s = max(stats[3 + i] - c, 0.0)
+    w = s / (s + c) if c > 0.0 else 1.0
+    return stats[i] + w * (bend[i] - stats[i]), w
 
 
 @_compiled(inline="always")
@@ -570,7 +580,7 @@ def _put_fitted(q, body, T, cP, cT, R):
 # --------------------------------------------------------------------------------------------
 # One frame
 
-@_compiled()
+@_compiled(inline="always")
 def _torso_points(p, t, params, state, variant, q):
     """The points the torso frames are built from, into ``q (25, 3)``: the segmented torso's
     fitted torso points where the template runs, the measured points elsewhere. Returns
@@ -728,7 +738,7 @@ def _leg_plane(hip, knee, ankle, x):
     return _sub(knee, _mul(n, _dot(n, rk))), _sub(ankle, _mul(n, _dot(n, ra)))
 
 
-@_compiled()
+@_compiled(inline="always")
 def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
     """The points the limb vectors are read from, into ``out (25, 3)``: the measured ones, with
     each limb chain (shoulder, elbow, wrist; hip, knee, ankle) fitted to its two bone lengths
@@ -941,7 +951,7 @@ def _single_frame(q, ds):
                         _sub(_v(q, SHOULDER[0]), _v(q, SHOULDER[1])), 1.0, ds)
 
 
-@_compiled()
+@_compiled(inline="always")
 def _segment_frames(q, variant, ds, state):
     """The five torso frames (left/right upper, left/right lower, head) of a variant."""
     if variant == SEGMENTED:
@@ -983,7 +993,7 @@ def _segment_frames(q, variant, ds, state):
     return f, f, f, f, f
 
 
-@_compiled()
+@_compiled(inline="always")
 def _write_frame(frames_out, slot, frame):
     for j in range(3):
         for i in range(3):
@@ -1168,7 +1178,26 @@ def initial_target_state(n_links: int, initial_targets: np.ndarray) -> np.ndarra
     return state
 
 
-@_compiled()
+#: Where ``sin(angle - limit)`` is this far from 0 its sign decides ``angle > limit`` (its
+#: rounding error is about 1e-16); nearer, atan2 decides.
+_TURN_MARGIN = 1e-9
+
+
+@_compiled(inline="always")
+def _turned_more(sine, cosine, limit, cos_limit, sin_limit):
+    """``atan2(sine, cosine) > limit`` (``sine >= 0``, unit vectors' sine and cosine, ``limit``
+    in [0, pi]) mostly without the arc tangent: the sign of ``sin(angle - limit)``, which is
+    positive exactly where the angle (in [0, pi]) exceeds the limit. Within
+    :data:`_TURN_MARGIN` of 0 the arc tangent itself decides, so the answer is atan2's."""
+    d = sine * cos_limit - cosine * sin_limit
+    if d > _TURN_MARGIN:
+        return True
+    if d < -_TURN_MARGIN:
+        return False
+    return math.atan2(sine, cosine) > limit
+
+
+@_compiled(inline="always")
 def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, upper, kind,
                  periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate,
                  human_out, target_out, limited_out, held_out):
@@ -1206,6 +1235,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
     n_links = len(link_a)
     # Which links turned fast, as bits (a frame allocates nothing); more than 64 links: none.
     fast = 0
+    cos_turn, sin_turn = math.cos(turn_rad), math.sin(turn_rad)
     for li in range(n_links):
         v = _sub(_v(p, link_b[li]), _v(p, link_a[li]))
         length = _norm(v)
@@ -1213,9 +1243,10 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
             continue
         u = _mul(v, 1.0 / length)
         base = T_LINKS + 4 * li
-        if tstate[base + 3] != 0.0:
+        if tstate[base + 3] != 0.0 and li < 64:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            if li < 64 and math.atan2(_norm(_cross(u, before)), _dot(u, before)) > turn_rad:
+            if _turned_more(_norm(_cross(u, before)), _dot(u, before), turn_rad, cos_turn,
+                            sin_turn):
                 fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
@@ -1223,7 +1254,8 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         j = canon[c]
         allow = first or kind[c] == KIND_HAND
         if not allow and not (kind[c] == KIND_HEAD and use_face):
-            for li in joint_links[j]:
+            for m in range(joint_links.shape[1]):     # by index: a row view costs refcounts
+                li = joint_links[j, m]
                 if li >= 0 and li < 64 and (fast >> li) & 1:
                     allow = True
         h, target, limited = next_target(sign[c] * angles[j] + offset[c], previous_targets[c],
@@ -1283,7 +1315,7 @@ def unpack_context(floats, ints, n_slots):
     o = _I_HEADER
     canon = ints[o:o + columns]
     kind = ints[o + columns:o + 2 * columns]
-    periodic = ints[o + 2 * columns:o + 3 * columns] != 0
+    periodic = ints[o + 2 * columns:o + 3 * columns]      # 0/1 (a comparison would allocate)
     o += 3 * columns
     link_a = ints[o:o + n_links]
     link_b = ints[o + n_links:o + 2 * n_links]
@@ -1347,7 +1379,7 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     return True
 
 
-@_compiled()
+@_compiled(inline="always")
 def frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
                   periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
                   out, limited, held):
