@@ -558,12 +558,19 @@ def _shrunk_rotation(R_w, R_b, noise, stats, alpha, sigma2, axes):
 
 
 @_compiled(inline="always")
+def _update_running_stats(stats, i, value, alpha):
+    """The exponentially weighted running mean ``stats[i]`` and variance ``stats[3 + i]`` of a
+    value, updated with ``value`` and weight ``alpha`` (the bend and arm shrinkages' rule)."""
+    e = value - stats[i]
+    stats[i] += alpha * e
+    stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * e * e)
+
+
+@_compiled(inline="always")
 def _shrunk_axis(bend, noise, stats, alpha, sigma2, i):
     """One axis of :func:`_shrunk_rotation`: the running mean and variance updated, then
     ``(shrunk bend, its weight)``."""
-    d = bend[i] - stats[i]
-    stats[i] += alpha * d
-    stats[3 + i] = (1.0 - alpha) * (stats[3 + i] + alpha * d * d)
+    _update_running_stats(stats, i, bend[i], alpha)
     c = noise[i] * sigma2
     s = max(stats[3 + i] - c, 0.0)
     w = s / (s + c) if c > 0.0 else 1.0
@@ -829,9 +836,7 @@ def _shrunk_component(d, st, i, alpha, c, max_sd):
     ``st[3 + i]``, updated here with weight ``alpha``) by ``S / (S + c)``, ``S`` the running
     variance less the noise's running mean ``st[6]``, by at most ``max_sd`` noise deviations
     ``sqrt(c)``: ``(value, weight)``."""
-    e = d[i] - st[i]
-    st[i] += alpha * e
-    st[3 + i] = (1.0 - alpha) * (st[3 + i] + alpha * e * e)
+    _update_running_stats(st, i, d[i], alpha)
     if not c > 0.0:
         return d[i], 1.0
     s = max(st[3 + i] - st[6], 0.0)
