@@ -40,6 +40,7 @@ import numpy as np
 
 from . import mapping_kernels as mk
 from .continuity import blend, conditioning_weight, wrap
+from .kernel_views import as_rows, borrowed
 from .mapping_kernels import (
     P_DEGENERATE,
     P_HYPEREXTENSION,
@@ -559,11 +560,13 @@ def robot_frame_step(points, t, joint_state, hand_state, face, floats, ints, out
     if (points.shape[0] != mk.N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
             or (joint_state is not None and joint_state.shape[0] != mk.N_POINTS)):
         return False
+    # The call's own arguments, borrowed for its duration (kernel_views: no reference counts).
+    points, floats, ints, out = borrowed(points), borrowed(floats), borrowed(ints), borrowed(out)
     (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
      turn_rad, sign, offset, lower, upper, spec, state, tstate, angles, weights, frames, human,
      scratch, o) = unpack_robot_context(floats, ints)
     p = mk.usable_points(points, joint_state, ints[4] != 0,
-                         floats[o:o + 3 * mk.N_POINTS].reshape(mk.N_POINTS, 3))
+                         as_rows(floats[o:o + 3 * mk.N_POINTS], mk.N_POINTS, 3))
     robot_step(p, t, variant, params, spec, state, angles, weights, frames, scratch)
     mk.frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
                      periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human,
@@ -580,7 +583,7 @@ def unpack_robot_context(floats, ints):
     columns, n_links = ints[1], ints[2]
     (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
      turn_rad, sign, offset, lower, upper, o) = mk.unpack_context(floats, ints, N_ROLES)
-    spec = floats[o:o + N_BLOCKS * SPEC_WIDTH].reshape(N_BLOCKS, SPEC_WIDTH)
+    spec = as_rows(floats[o:o + N_BLOCKS * SPEC_WIDTH], N_BLOCKS, SPEC_WIDTH)
     o += N_BLOCKS * SPEC_WIDTH
     state = floats[o:o + ROBOT_STATE_SIZE]
     o += ROBOT_STATE_SIZE
@@ -594,7 +597,7 @@ def unpack_robot_context(floats, ints):
     o += 9 * mk.N_FRAMES
     human = floats[o:o + columns]
     o += columns
-    scratch = floats[o:o + 6 * mk.N_POINTS].reshape(2 * mk.N_POINTS, 3)
+    scratch = as_rows(floats[o:o + 6 * mk.N_POINTS], 2 * mk.N_POINTS, 3)
     o += 6 * mk.N_POINTS
     return (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params,
             max_jump, turn_rad, sign, offset, lower, upper, spec, state, tstate, angles,

@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 
 from .continuity import blend, conditioning_weight, next_target
+from .kernel_views import as_rows, borrowed
 from .skeleton import JOINT_INDEX
 
 
@@ -364,7 +365,7 @@ def _template_fit(p, body, outlier_m, st):
     zero = (0.0, 0.0, 0.0)
     if st[0] == 0.0:
         return False, present, zero, zero, 0.0
-    T = st[12:12 + 3 * k].reshape(k, 3)
+    T = as_rows(st[12:12 + 3 * k], k, 3)
     R = st[3:12]
     use = present
     cP, cT, worst, worst_r, ss, ok = _fit(p, body, T, use, R)
@@ -383,7 +384,7 @@ def _template_update(p, body, t, tau_s, st, fitted, use, cP):
     """The template's shape follows the fitted body slowly: a running mean at first, then an
     exponential memory of ``tau_s``; it starts from the first frame with every point."""
     k = len(body)
-    T = st[12:12 + 3 * k].reshape(k, 3)
+    T = as_rows(st[12:12 + 3 * k], k, 3)
     if st[0] == 0.0:
         if use == (1 << k) - 1:
             st[0], st[1], st[2] = 1.0, 0.0, t
@@ -599,8 +600,8 @@ def _torso_points(p, t, params, state, variant, q):
     tau, outlier = params[P_TAU], params[P_OUTLIER]
     su, sl, sw = state[S_UPPER:S_LOWER], state[S_LOWER:S_WHOLE], state[S_WHOLE:S_BEND]
     ku, kl, kw = len(UPPER_BODY), len(LOWER_BODY), len(WHOLE_BODY)
-    Tu, Tl = su[12:12 + 3 * ku].reshape(ku, 3), sl[12:12 + 3 * kl].reshape(kl, 3)
-    Tw = sw[12:12 + 3 * kw].reshape(kw, 3)
+    Tu, Tl = as_rows(su[12:12 + 3 * ku], ku, 3), as_rows(sl[12:12 + 3 * kl], kl, 3)
+    Tw = as_rows(sw[12:12 + 3 * kw], kw, 3)
     ok_u, use_u, cPu, cTu, ss_u = _template_fit(p, UPPER_BODY, outlier, su)
     ok_l, use_l, cPl, cTl, ss_l = _template_fit(p, LOWER_BODY, outlier, sl)
     Ru = (su[3], su[4], su[5], su[6], su[7], su[8], su[9], su[10], su[11])
@@ -1325,7 +1326,7 @@ def unpack_context(floats, ints, n_slots):
     link_a = ints[o:o + n_links]
     link_b = ints[o + n_links:o + 2 * n_links]
     o += 2 * n_links
-    joint_links = ints[o:o + n_slots * width].reshape(n_slots, width)
+    joint_links = as_rows(ints[o:o + n_slots * width], n_slots, width)
     o += n_slots * width
     limited = ints[o:o + columns]
     held = ints[o + columns:o + columns + N_CANONICAL]
@@ -1358,6 +1359,8 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     if (points.shape[0] != N_POINTS or points.shape[1] != 3 or out.shape[0] != columns
             or (joint_state is not None and joint_state.shape[0] != N_POINTS)):
         return False
+    # The call's own arguments, borrowed for its duration (kernel_views: no reference counts).
+    points, floats, ints, out = borrowed(points), borrowed(floats), borrowed(ints), borrowed(out)
     (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
      turn_rad, sign, offset, lower, upper, o) = unpack_context(floats, ints, N_CANONICAL)
     state = floats[o:o + STATE_SIZE]
@@ -1372,11 +1375,11 @@ def frame_step(points, t, joint_state, hand_state, face, floats, ints, out):
     o += 9 * N_FRAMES
     human = floats[o:o + columns]
     o += columns
-    scratch = floats[o:o + 6 * N_POINTS].reshape(2 * N_POINTS, 3)
+    scratch = as_rows(floats[o:o + 6 * N_POINTS], 2 * N_POINTS, 3)
     o += 6 * N_POINTS
     # Untracked points (and inferred ones under the "hold" policy) are not used.
     p = usable_points(points, joint_state, ints[_I_HOLD_INFERRED] != 0,
-                      floats[o:o + 3 * N_POINTS].reshape(N_POINTS, 3))
+                      as_rows(floats[o:o + 3 * N_POINTS], N_POINTS, 3))
     galvvj_step(p, t, variant, params, state, angles, weights, frames, scratch)
     frame_targets(angles, p, face, hand_state, canon, sign, offset, lower, upper, kind,
                   periodic, link_a, link_b, joint_links, max_jump, turn_rad, tstate, human, out,
