@@ -785,7 +785,8 @@ class FrameMapper:
                                          self._side.spec)
         self._hold_inferred = config.mapping.inferred_policy == "hold"
         self._n = len(self._side.joint_names)
-        self.reset()
+        self._step, self._fresh_floats, self._ints = self._context()
+        self._floats = self._fresh_floats.copy()
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -793,19 +794,20 @@ class FrameMapper:
 
     def reset(self) -> None:
         """Forget every earlier frame (a new demonstrator, a new session)."""
+        self._floats[:] = self._fresh_floats
+
+    def _context(self) -> tuple[Any, np.ndarray, np.ndarray]:
+        """The compiled step and its context buffers (floats with the state of no frame yet)."""
         side = self._side
         if side.on_robot_axes:
             from . import limb_kernels
 
-            self._step = limb_kernels.robot_frame_step
-            self._floats, self._ints = limb_kernels.pack_robot_context(
+            return (limb_kernels.robot_frame_step, *limb_kernels.pack_robot_context(
                 self._variant, self._params, side.spec, side.angle_state(), *side.args(),
-                side.target_state(), self._hold_inferred)
-            return
-        self._step = kernels.frame_step
-        self._floats, self._ints = kernels.pack_frame_context(
+                side.target_state(), self._hold_inferred))
+        return (kernels.frame_step, *kernels.pack_frame_context(
             self._variant, self._params, side.angle_state(), *side.args(),
-            side.target_state(), self._hold_inferred)
+            side.target_state(), self._hold_inferred))
 
     def map_frame(self, points_m: np.ndarray, time_s: float, *,
                   joint_state: np.ndarray | None = None,

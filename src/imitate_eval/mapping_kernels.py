@@ -242,10 +242,14 @@ def _kabsch_svd(p, body, T, use, cP, cT, R):
             R[3 * i + j] = M[i, j]
 
 
+#: The last step of the polar iteration: the error it leaves is below 1e-16.
+POLAR_DONE = 1e-8
+
+
 @_compiled()
 def _polar_rotation(m, R):
     """The rotation nearest the 3x3 matrix ``m`` (a row-major 9-tuple), into ``R``: its
-    orthogonal polar factor by Newton's iteration with determinant scaling (Higham), quadratic
+    orthogonal polar factor by Newton's iteration with scaling (Higham), quadratic
     from the start. False where ``m`` is singular or the factor is a reflection (then SVD
     decides)."""
     a, b, c, d, e, f, g, h, i = m
@@ -257,8 +261,15 @@ def _polar_rotation(m, R):
         det = a * c00 + b * c01 + c * c02
         if not abs(det) > 1e-300:
             return False
-        # Scaling speeds up the first steps; near convergence |det| is 1 and it is left out.
-        zeta = abs(det) ** (-1.0 / 3.0) if abs(abs(det) - 1.0) > 1e-3 else 1.0
+        # Scaling speeds up the first steps (any positive factor keeps the same limit); near
+        # convergence |det| is 1 and it is left out. The factor brings the root mean square
+        # of the singular values to 1 (one square root: the determinant's cube root, in
+        # libm, was a twentieth of the whole frame).
+        if abs(abs(det) - 1.0) > 1e-3:
+            zeta = math.sqrt(3.0 / (a * a + b * b + c * c + d * d + e * e + f * f + g * g
+                                    + h * h + i * i))
+        else:
+            zeta = 1.0
         u, v = 0.5 * zeta, 0.5 / (zeta * det)
         na, nb, nc = u * a + v * c00, u * b + v * c01, u * c + v * c02
         nd, ne, nf = u * d + v * c10, u * e + v * c11, u * f + v * c12
@@ -266,7 +277,9 @@ def _polar_rotation(m, R):
         change = max(abs(na - a), abs(nb - b), abs(nc - c), abs(nd - d), abs(ne - e),
                      abs(nf - f), abs(ng - g), abs(nh - h), abs(ni - i))
         a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
-        if change < 1e-13:          # quadratic: the next step would be at rounding level
+        # Quadratic convergence: a step of ``change`` leaves an error of about change^2 / 2,
+        # below rounding (1e-16) once the step is below POLAR_DONE.
+        if change < POLAR_DONE:
             break
     if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
         return False
