@@ -605,10 +605,11 @@ def _put_fitted(q, body, T, cP, cT, R):
 def _torso_points(p, t, params, state, variant, q):
     """The points the torso frames are built from, into ``q (25, 3)``: the segmented torso's
     fitted torso points where the template runs, the measured points elsewhere. Returns
-    ``q`` or ``p`` (no template)."""
+    ``q`` or ``p`` (no template). Only the torso's points (:data:`WHOLE_BODY`) of ``q`` are
+    written: the frames and the limb fit's roots read nothing else."""
     if params[P_TEMPLATE] == 0.0 or variant != SEGMENTED:
         return p
-    for j in range(p.shape[0]):
+    for j in WHOLE_BODY:
         q[j, 0], q[j, 1], q[j, 2] = p[j, 0], p[j, 1], p[j, 2]
     tau, outlier = params[P_TAU], params[P_OUTLIER]
     su, sl, sw = state[S_UPPER:S_LOWER], state[S_LOWER:S_WHOLE], state[S_WHOLE:S_BEND]
