@@ -524,6 +524,17 @@ def robot_map_batch(points, times, variant, params, spec, state, face, hands, us
                     max_jump, turn_rad, tstate, angles, weights, frames_out, human, target,
                     limited, held):
     """:func:`robot_step` and ``mapping_kernels.targets_step`` over every frame."""
+    # The call's own arguments, borrowed for its duration (kernel_views: the row views of
+    # every frame then cost no reference counts).
+    (points, times, params, spec, state, face, hands, canon, sign, offset, lower, upper, kind,
+     periodic, link_a, link_b, joint_links, tstate, angles, weights, frames_out, human, target,
+     limited, held) = (
+        borrowed(points), borrowed(times), borrowed(params), borrowed(spec), borrowed(state),
+        borrowed(face), borrowed(hands), borrowed(canon), borrowed(sign), borrowed(offset),
+        borrowed(lower), borrowed(upper), borrowed(kind), borrowed(periodic), borrowed(link_a),
+        borrowed(link_b), borrowed(joint_links), borrowed(tstate), borrowed(angles),
+        borrowed(weights), borrowed(frames_out), borrowed(human), borrowed(target),
+        borrowed(limited), borrowed(held))
     scratch = np.empty((2 * mk.N_POINTS, 3))
     for k in range(points.shape[0]):
         robot_step(points[k], times[k], variant, params, spec, state, angles[k], weights[k],

@@ -1289,6 +1289,17 @@ def map_batch(points, times, variant, params, state, face, hands, use_face, cano
               offset, lower, upper, kind, periodic, link_a, link_b, joint_links, max_jump,
               turn_rad, tstate, angles, weights, frames_out, human, target, limited, held):
     """:func:`galvvj_step` and :func:`targets_step` over every frame (``map_session``)."""
+    # The call's own arguments, borrowed for its duration (kernel_views: the row views of
+    # every frame then cost no reference counts).
+    (points, times, params, state, face, hands, canon, sign, offset, lower, upper, kind,
+     periodic, link_a, link_b, joint_links, tstate, angles, weights, frames_out, human, target,
+     limited, held) = (
+        borrowed(points), borrowed(times), borrowed(params), borrowed(state), borrowed(face),
+        borrowed(hands), borrowed(canon), borrowed(sign), borrowed(offset), borrowed(lower),
+        borrowed(upper), borrowed(kind), borrowed(periodic), borrowed(link_a),
+        borrowed(link_b), borrowed(joint_links), borrowed(tstate), borrowed(angles),
+        borrowed(weights), borrowed(frames_out), borrowed(human), borrowed(target),
+        borrowed(limited), borrowed(held))
     scratch = np.empty((2 * points.shape[1], 3))
     for k in range(points.shape[0]):
         galvvj_step(points[k], times[k], variant, params, state, angles[k], weights[k],
