@@ -24,6 +24,7 @@ from numba import njit
 from imitate_eval import limb_kernels as lk
 from imitate_eval import mapping_kernels as mk
 from imitate_eval.config import Config, MappingConfig
+from imitate_eval.kernel_views import as_rows, borrowed
 from imitate_eval.mapping import FrameMapper
 from imitate_eval.robot import load_robot
 
@@ -35,14 +36,16 @@ PARTS = ("context views", "tracking states", "torso template and shrinkage", "se
 
 @njit(cache=True, error_model="numpy")
 def _staged(points, t, joint_state, hand_state, face, floats, ints, out, stop):
-    """``robot_frame_step`` (shape checks left out) up to part ``stop`` of :data:`PARTS`."""
+    """``robot_frame_step`` (shape checks left out; its arguments borrowed as it borrows them)
+    up to part ``stop`` of :data:`PARTS`."""
+    points, floats, ints, out = borrowed(points), borrowed(floats), borrowed(ints), borrowed(out)
     (canon, kind, periodic, link_a, link_b, joint_links, limited, held, params, max_jump,
      turn_rad, sign, offset, lower, upper, spec, state, tstate, angles, weights, frames,
      human, scratch, o) = lk.unpack_robot_context(floats, ints)
     if stop == 0:
         return
     p = mk.usable_points(points, joint_state, ints[4] != 0,
-                         floats[o:o + 3 * mk.N_POINTS].reshape(mk.N_POINTS, 3))
+                         as_rows(floats[o:o + 3 * mk.N_POINTS], mk.N_POINTS, 3))
     if stop == 1:
         return
     variant = ints[0]
@@ -155,12 +158,12 @@ def main() -> None:
                 for p, t, s, h, fa in calls:
                     _empty(p, t, s, h, fa, floats, ints, out)
 
-        def mapper_pass(passes, mapper=mapper, out=out):
+        def mapper_pass(passes, mapper=mapper, out=out, calls=calls):
             for _ in range(passes):
                 mapper.reset()
-                for k in range(n):
-                    mapper.map_frame(points[k], float(times[k]), joint_state=states[k],
-                                     hand_state=hands[k], face_angles_rad=face[k], out=out)
+                for p, t, s, h, fa in calls:
+                    mapper.map_frame(p, t, joint_state=s, hand_state=h, face_angles_rad=fa,
+                                     out=out)
 
         measures["empty compiled call from Python, the same arguments"] = (empty_pass, 30)
         measures["FrameMapper.map_frame in a Python loop"] = (mapper_pass, 30)
