@@ -52,6 +52,7 @@ from .mapping_kernels import (
     _cross,
     _dot,
     _finite3,
+    _mat3,
     _norm,
     _sub,
     _v,
@@ -71,8 +72,8 @@ ANKLE_NONE, ANKLE_LINEAR, ANKLE_PAIR = 0, 1, 2
 BLOCK_LEFT_ARM, BLOCK_RIGHT_ARM, BLOCK_LEFT_LEG, BLOCK_RIGHT_LEG, BLOCK_HEAD, BLOCK_WAIST = range(6)
 N_BLOCKS = 6
 
-# A pair's constants (``pair_constants``): A, B, phi, sigma, orthonormal.
-PAIR_SIZE = 5
+# A pair's constants (``pair_constants``): A, B, phi, sigma, orthonormal, cos phi, sin phi.
+PAIR_SIZE = 7
 
 # Limb row layout (integers are stored as floats).
 L_METHOD, L_LEG, L_SIDE = 0, 1, 2
@@ -82,20 +83,24 @@ L_ANKLE, L_A1, L_A2 = 10, 11, 12            # ankle rule and slots (chain order)
 L_LIN = 13                                  # 2 ankles x 3 terms x (slot, coefficient)
 L_AX = 25                                   # axes s1, s2, tw, b (3 each)
 L_D1, L_D2 = 37, 40                         # link directions at the zero posture
-L_PAIR1, L_PAIR2 = 43, 48                   # pair constants: (s1, s2; d1), (tw, b; d2)
-L_FLEX, L_PSI0 = 53, 54                     # SWING/FRAME bend: flexion sign, zero-pose angle
-L_E = 55                                    # FRAME: chain axes e1, e2, e3 (9)
-L_ESLOT = 64                                # FRAME: their slots (3)
-L_EPAIR = 67                                # FRAME: pair constants (e1, e2; e3)
-L_EC3, L_ECV, L_EV3 = 72, 75, 78            # FRAME: T0^T e3, T0^T v3, v3 (3 each)
-L_ANK_AX = 81                               # ankle axes a1, a2 (6), sole normal (3)
-L_ANK_PAIR = 90                             # ankle pair constants
-SPEC_WIDTH = 95
+L_PAIR1 = 43                                # pair constants: (s1, s2; d1), then (tw, b; d2)
+L_PAIR2 = L_PAIR1 + PAIR_SIZE
+L_FLEX = L_PAIR2 + PAIR_SIZE                # SWING/FRAME bend: flexion sign,
+L_PSI0 = L_FLEX + 1                         # zero-pose angle
+L_E = L_PSI0 + 1                            # FRAME: chain axes e1, e2, e3 (9)
+L_ESLOT = L_E + 9                           # FRAME: their slots (3)
+L_EPAIR = L_ESLOT + 3                       # FRAME: pair constants (e1, e2; e3)
+L_EC3 = L_EPAIR + PAIR_SIZE                 # FRAME: T0^T e3, T0^T v3, v3 (3 each)
+L_ECV, L_EV3 = L_EC3 + 3, L_EC3 + 6
+L_ANK_AX = L_EV3 + 3                        # ankle axes a1, a2 (6), sole normal (3)
+L_ANK_PAIR = L_ANK_AX + 9                   # ankle pair constants
+SPEC_WIDTH = L_ANK_PAIR + PAIR_SIZE
 
 # Head row: slots, signs that bring the angles to NAO's convention, pitch axis.
 H_YAW, H_PITCH, H_PITCH_AXIS = 0, 1, 2       # slots (-1 none), axis (3)
 # Waist row: count, slots (3), axes (9), pair constants (e1, e2; e3), v3 (3).
-W_COUNT, W_SLOTS, W_AXES, W_PAIR, W_V3 = 0, 1, 4, 13, 18
+W_COUNT, W_SLOTS, W_AXES, W_PAIR = 0, 1, 4, 13
+W_V3 = W_PAIR + PAIR_SIZE
 
 # Extra state after the torso state (``mapping_kernels.STATE_SIZE``): the last role angles and
 # each limb's last bend axis (in its parent torso frame).
@@ -131,14 +136,60 @@ def _axpy(a, s, b):
     return (a[0] + s * b[0], a[1] + s * b[1], a[2] + s * b[2])
 
 
-@_compiled()
-def rotate(axis, angle, v):
-    """``R(axis, angle) v`` (Rodrigues; ``axis`` a unit vector)."""
-    c, s = math.cos(angle), math.sin(angle)
+@_compiled(inline="always")
+def _rotate_cs(axis, c, s, v):
+    """``R(axis, angle) v`` from the angle's cosine ``c`` and sine ``s`` (Rodrigues)."""
     k = _dot(axis, v) * (1.0 - c)
     w = _cross(axis, v)
     return (v[0] * c + w[0] * s + axis[0] * k, v[1] * c + w[1] * s + axis[1] * k,
             v[2] * c + w[2] * s + axis[2] * k)
+
+
+@_compiled()
+def rotate(axis, angle, v):
+    """``R(axis, angle) v`` (Rodrigues; ``axis`` a unit vector)."""
+    return _rotate_cs(axis, math.cos(angle), math.sin(angle), v)
+
+
+@_compiled(inline="always")
+def _rotation_matrix(axis, c, s):
+    """``R(axis, angle)`` (row-major 9-tuple) from the angle's cosine ``c`` and sine ``s``."""
+    x, y, z = axis
+    v = 1.0 - c
+    return (c + x * x * v, x * y * v - z * s, x * z * v + y * s,
+            x * y * v + z * s, c + y * y * v, y * z * v - x * s,
+            x * z * v - y * s, y * z * v + x * s, c + z * z * v)
+
+
+@_compiled(inline="always")
+def _frame_times(frame, m):
+    """``frame m``: the frame turned by the row-major rotation ``m`` (its own components)."""
+    return (_out(frame, (m[0], m[3], m[6])), _out(frame, (m[1], m[4], m[7])),
+            _out(frame, (m[2], m[5], m[8])))
+
+
+@_compiled(inline="always")
+def _cos_sin(angle, x, y, h):
+    """``(cos, sin)`` of ``angle = atan2(y, x)`` with ``h = |(x, y)|``: ``(x / h, y / h)``
+    (no trigonometry) where ``h`` is positive and finite, ``angle``'s own otherwise (atan2 of
+    signed zeros is 0 or +-pi)."""
+    if 0.0 < h < math.inf:
+        return x / h, y / h
+    return math.cos(angle), math.sin(angle)
+
+
+@_compiled(inline="always")
+def _atan2_sign(y, x):
+    """The sign of ``atan2(y, x)`` (finite ``x``, ``y``) without it: -1, 0 (a signed zero) or
+    1."""
+    if y > 0.0:
+        return 1.0
+    if y < 0.0:
+        return -1.0
+    # y is a zero: atan2 is +-0 towards x >= +0, +-pi towards x <= -0.
+    if x > 0.0 or (x == 0.0 and math.copysign(1.0, x) > 0.0):
+        return 0.0
+    return math.copysign(1.0, y)
 
 
 @_compiled()
@@ -158,9 +209,7 @@ def _out(frame, c):
 @_compiled()
 def _rotated_frame(frame, axis, angle):
     """``frame R(axis, angle)``: the frame turned about ``axis`` (its own components)."""
-    return (_out(frame, rotate(axis, angle, (1.0, 0.0, 0.0))),
-            _out(frame, rotate(axis, angle, (0.0, 1.0, 0.0))),
-            _out(frame, rotate(axis, angle, (0.0, 0.0, 1.0))))
+    return _frame_times(frame, _rotation_matrix(axis, math.cos(angle), math.sin(angle)))
 
 
 @_compiled()
@@ -177,45 +226,76 @@ def subproblem1(a, v, u):
     return math.atan2(_dot(a, _cross(vp, up)), _dot(vp, up))
 
 
+@_compiled(inline="always")
+def _constants(row, o):
+    """A pair's constants ``row[o:o + PAIR_SIZE]`` as a tuple (floats, not an array view)."""
+    return (row[o], row[o + 1], row[o + 2], row[o + 3], row[o + 4], row[o + 5], row[o + 6])
+
+
 @_compiled()
-def pair(a1, a2, d, row, o, u):
-    """``(t1, t2, sine)`` with ``R(a1, t1) R(a2, t2) d`` along ``u`` (subproblem 2): ``t2`` from
-    ``a1 . u = A + B cos(t2 - phi)`` on the branch ``sigma`` (constants ``row[o:o + 5]``,
-    :func:`imitate_eval.limbs.pair_constants`), ``t1`` by projection; ``sine`` is ``u``'s sine
-    from ``a1`` (``t1``'s conditioning). A ``u`` out of reach (tilted axes) gets the nearest
-    reachable direction."""
-    big_a, big_b, phi, sigma, ortho = row[o], row[o + 1], row[o + 2], row[o + 3], row[o + 4]
+def _pair(a1, a2, d, constants, u):
+    """:func:`pair` on its constants as a tuple, with both angles' cosines and sines:
+    ``(t1, t2, sine, cos t1, sin t1, cos t2, sin t2)``, these from the vectors the angles are
+    read from (``t2 = phi + sigma delta``: the sum formulas with ``cos phi``, ``sin phi``)."""
+    big_a, big_b, phi, sigma, ortho, c_phi, s_phi = constants
     up = _perp(a1, u)
     k = _dot(a1, u)
     perp = _norm(up)
+    u_norm = _norm(u)
     if ortho != 0.0:
         delta = math.atan2(perp, k)
+        c_delta, s_delta = _cos_sin(delta, k, perp, u_norm)
     else:
-        c = (k / _norm(u) - big_a) / big_b
-        delta = math.acos(min(max(c, -1.0), 1.0))
+        c_delta = min(max((k / u_norm - big_a) / big_b, -1.0), 1.0)
+        delta = math.acos(c_delta)
+        s_delta = math.sqrt(1.0 - c_delta * c_delta)
     t2 = phi + sigma * delta
     if not -math.pi <= t2 <= math.pi:
         t2 = wrap(t2)
-    v = rotate(a2, t2, d)
+    c2 = c_phi * c_delta - s_phi * sigma * s_delta
+    s2 = s_phi * c_delta + c_phi * sigma * s_delta
+    v = _rotate_cs(a2, c2, s2, d)
     vp = _perp(a1, v)
-    t1 = math.atan2(_dot(a1, _cross(vp, up)), _dot(vp, up))
-    return t1, t2, perp / _norm(u)
+    y, x = _dot(a1, _cross(vp, up)), _dot(vp, up)
+    t1 = math.atan2(y, x)
+    c1, s1 = _cos_sin(t1, x, y, math.sqrt(x * x + y * y))
+    return t1, t2, perp / u_norm, c1, s1, c2, s2
 
 
 @_compiled()
-def _rotation_cols(frame, a1, t1, a2, t2):
-    """``frame R(a1, t1) R(a2, t2)`` (axes in the frame's own components)."""
-    return (_out(frame, rotate(a1, t1, rotate(a2, t2, (1.0, 0.0, 0.0)))),
-            _out(frame, rotate(a1, t1, rotate(a2, t2, (0.0, 1.0, 0.0)))),
-            _out(frame, rotate(a1, t1, rotate(a2, t2, (0.0, 0.0, 1.0)))))
+def pair(a1, a2, d, row, o, u):
+    """``(t1, t2, sine)`` with ``R(a1, t1) R(a2, t2) d`` along ``u`` (subproblem 2): ``t2`` from
+    ``a1 . u = A + B cos(t2 - phi)`` on the branch ``sigma`` (constants ``row[o:o + 7]``,
+    :func:`imitate_eval.limbs.pair_constants`), ``t1`` by projection; ``sine`` is ``u``'s sine
+    from ``a1`` (``t1``'s conditioning). A ``u`` out of reach (tilted axes) gets the nearest
+    reachable direction."""
+    t1, t2, sine, _, _, _, _ = _pair(a1, a2, d, _constants(row, o), u)
+    return t1, t2, sine
+
+
+@_compiled(inline="always")
+def _cos_sin_if(value, angle, c, s):
+    """``(c, s)``, the cosine and sine of ``angle``, where ``value`` is ``angle``; ``value``'s
+    own otherwise (a blended or kept angle)."""
+    if value == angle:
+        return c, s
+    return math.cos(value), math.sin(value)
+
+
+@_compiled()
+def _rotation_cols(frame, a1, c1, s1, a2, c2, s2):
+    """``frame R(a1, t1) R(a2, t2)`` (axes in the frame's own components), from the angles'
+    cosines and sines."""
+    return _frame_times(frame, _mat3(_rotation_matrix(a1, c1, s1),
+                                     _rotation_matrix(a2, c2, s2)))
 
 
 @_compiled()
 def euler3(e1, e2, e3, row, o, v3, target_e3, target_v3):
     """``(t1, t2, t3)`` of ``R = R(e1, t1) R(e2, t2) R(e3, t3)`` from ``R e3`` and ``R v3``
     (``v3`` perpendicular to ``e3``): the pair on ``e3``, then ``t3`` by projection."""
-    t1, t2, _ = pair(e1, e2, e3, row, o, target_e3)
-    back = rotate(e2, -t2, rotate(e1, -t1, target_v3))
+    t1, t2, _, c1, s1, c2, s2 = _pair(e1, e2, e3, _constants(row, o), target_e3)
+    back = _rotate_cs(e2, c2, -s2, _rotate_cs(e1, c1, -s1, target_v3))
     return t1, t2, subproblem1(e3, v3, back)
 
 
@@ -317,24 +397,27 @@ def _limb(p, parent, row, block, params, state, angles, weights, frames_out):
         return
 
     # SWING and SEQ: the pair on the first link.
-    t1, t2, sine = pair(a_s1, a_s2, d1, row, L_PAIR1, u)
+    t1, t2, sine, c1, sn1, c2, sn2 = _pair(a_s1, a_s2, d1, _constants(row, L_PAIR1), u)
     w1 = conditioning_weight(sine, ill, well, ds) if u_ok else 0.0
     w2 = 1.0 if u_ok else 0.0
     _set(angles, weights, s1, blend(last[s1], t1, w1), w1)
     _set(angles, weights, s2, blend(last[s2], t2, w2), w2)
-    frame = _rotation_cols(parent, a_s1, angles[s1], a_s2, angles[s2])
+    c1, sn1 = _cos_sin_if(angles[s1], t1, c1, sn1)
+    c2, sn2 = _cos_sin_if(angles[s2], t2, c2, sn2)
+    frame = _rotation_cols(parent, a_s1, c1, sn1, a_s2, c2, sn2)
     _write_frame(frames_out, 5 + block, frame)
     w_local = _in(frame, link2_cam)
     if method == SEQ:
         # The twist and the bend, a pair on the second link in the first link's frame.
-        ty, tb, sine2 = pair(a_tw, a_b, d2, row, L_PAIR2, w_local)
+        consts = _constants(row, L_PAIR2)
+        ty, tb, sine2, _, _, _, _ = _pair(a_tw, a_b, d2, consts, w_local)
         if leg and w_ok and u_ok:
             raw = math.atan2(_norm(_cross(link1_cam, link2_cam)), _dot(link1_cam, link2_cam))
             if raw <= params[P_HYPEREXTENSION] and abs(wrap(ty - last[tw])) > 0.5 * math.pi:
                 # A hyperextended knee: the other branch keeps the thigh's twist.
-                alt = row[L_PAIR2:L_PAIR2 + PAIR_SIZE].copy()
-                alt[3] = -alt[3]
-                ty, tb, sine2 = pair(a_tw, a_b, d2, alt, 0, w_local)
+                alt = (consts[0], consts[1], consts[2], -consts[3], consts[4], consts[5],
+                       consts[6])
+                ty, tb, sine2, _, _, _, _ = _pair(a_tw, a_b, d2, alt, w_local)
         wy = conditioning_weight(sine2, ill, well, ds) if w_ok else 0.0
         wb = 1.0 if w_ok else 0.0
         _set(angles, weights, tw, blend(last[tw], ty, wy), wy)
@@ -344,9 +427,11 @@ def _limb(p, parent, row, block, params, state, angles, weights, frames_out):
         # direction by less than the hyperextension limit.
         flex, psi0 = row[L_FLEX], row[L_PSI0]
         bend = math.atan2(_norm(_cross(link1_cam, link2_cam)), _dot(link1_cam, link2_cam))
-        proj = math.atan2(_dot(a_b, _cross(d1, w_local)), _dot(d1, w_local))
         present = (math.isfinite(bend) and _finite3(w_local) and _norm(link2_cam) > TRIVIAL_M
                    and _norm(link1_cam) > TRIVIAL_M)
+        # The sign of the second link's angle about the bend axis (atan2's, without it; only
+        # where the link is present, so finite).
+        proj = _atan2_sign(_dot(a_b, _cross(d1, w_local)), _dot(d1, w_local)) if present else 0.0
         backwards = flex * proj < 0.0 and bend <= params[P_HYPEREXTENSION]
         wb = 1.0 if present else 0.0
         value = flex * (-bend if backwards else bend) - psi0

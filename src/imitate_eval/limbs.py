@@ -63,8 +63,8 @@ def pair_constants(a1: np.ndarray, a2: np.ndarray, d: np.ndarray, lower: float,
     """The constants of ``limb_kernels.pair`` for ``R(a1, t1) R(a2, t2) d``: ``A``, ``B``,
     ``phi`` of ``a1 . R(a2, t2) d = A + B cos(t2 - phi)``, the branch ``sigma`` (the half-turn of
     ``t2 = phi + sigma delta``, delta in [0, pi], that holds the middle of ``t2``'s range
-    ``[lower, upper]``) and whether the pair is orthonormal (A = 0, B = 1: the exact atan2
-    form)."""
+    ``[lower, upper]``), whether the pair is orthonormal (A = 0, B = 1: the exact atan2
+    form), and ``cos phi``, ``sin phi``."""
     a1, a2, d = _unit(a1), _unit(a2), _unit(d)
     along = float(a2 @ d)
     d_perp = d - along * a2
@@ -80,7 +80,10 @@ def pair_constants(a1: np.ndarray, a2: np.ndarray, d: np.ndarray, lower: float,
     ortho = 1.0 if abs(big_a) < _ORTHO_TOL and abs(big_b - 1.0) < _ORTHO_TOL else 0.0
     # Exact zeros and ones where the axes are the basis vectors (NAO): the kernel's arithmetic
     # then repeats NAO's own formulas term for term.
-    return np.array([0.0 if ortho else big_a, 1.0 if ortho else big_b, phi, sigma, ortho])
+    # cos phi and sin phi: the kernel turns cos and sin of delta into those of t2 without
+    # trigonometry (exactly 0 and +-1 on NAO's axes).
+    return np.array([0.0 if ortho else big_a, 1.0 if ortho else big_b, phi, sigma, ortho,
+                     c / big_b, s / big_b])
 
 
 def _clean(v: np.ndarray) -> np.ndarray:
@@ -370,11 +373,11 @@ def _limb_row(limb: Limb, roles: Mapping[str, str], limits: Mapping[str, tuple[f
             raise _fail(f"[roles] {roles[limb.pair[0]]}, {roles[limb.pair[1]]}: the two axes "
                         f"are parallel", source) from None
 
-    row[lk.L_PAIR1:lk.L_PAIR1 + 5] = constants(limb.axes[limb.pair[0]], limb.axes[limb.pair[1]],
-                                              limb.d1, limb.pair[1])
+    row[lk.L_PAIR1:lk.L_PAIR1 + lk.PAIR_SIZE] = constants(
+        limb.axes[limb.pair[0]], limb.axes[limb.pair[1]], limb.d1, limb.pair[1])
     if limb.method == lk.SEQ:
-        row[lk.L_PAIR2:lk.L_PAIR2 + 5] = constants(limb.axes[limb.twist], limb.axes[limb.bend],
-                                                  limb.d2, limb.bend)
+        row[lk.L_PAIR2:lk.L_PAIR2 + lk.PAIR_SIZE] = constants(
+            limb.axes[limb.twist], limb.axes[limb.bend], limb.d2, limb.bend)
     row[lk.L_FLEX], row[lk.L_PSI0] = limb.flex, limb.psi0
     row[lk.L_ESLOT:lk.L_ESLOT + 3] = -1.0
     if limb.method == lk.FRAME:
@@ -388,7 +391,7 @@ def _limb_row(limb: Limb, roles: Mapping[str, str], limits: Mapping[str, tuple[f
         for k in range(3):
             row[lk.L_E + 3 * k:lk.L_E + 3 * k + 3] = e[k]
             row[lk.L_ESLOT + k] = slot[limb.chain[k]]
-        row[lk.L_EPAIR:lk.L_EPAIR + 5] = constants(e[0], e[1], e[2], limb.chain[1])
+        row[lk.L_EPAIR:lk.L_EPAIR + lk.PAIR_SIZE] = constants(e[0], e[1], e[2], limb.chain[1])
         row[lk.L_EC3:lk.L_EC3 + 3] = triad.T @ e[2]
         row[lk.L_ECV:lk.L_ECV + 3] = triad.T @ v3
         row[lk.L_EV3:lk.L_EV3 + 3] = v3
@@ -411,8 +414,8 @@ def _limb_row(limb: Limb, roles: Mapping[str, str], limits: Mapping[str, tuple[f
             row[lk.L_ANK_AX + 3:lk.L_ANK_AX + 6] = a2
             row[lk.L_ANK_AX + 6:lk.L_ANK_AX + 9] = sole
             try:
-                row[lk.L_ANK_PAIR:lk.L_ANK_PAIR + 5] = pair_constants(a1, a2, sole,
-                                                                      *lim[limb.ankles[1]])
+                row[lk.L_ANK_PAIR:lk.L_ANK_PAIR + lk.PAIR_SIZE] = pair_constants(
+                    a1, a2, sole, *lim[limb.ankles[1]])
             except ValueError:
                 raise _fail(f"[roles] the ankle axes of {roles[limb.ankles[0]]} and "
                             f"{roles[limb.ankles[1]]} cannot level the sole", source) from None
@@ -496,8 +499,8 @@ def _head_and_waist(m: _Model, roles: Mapping[str, str], body: np.ndarray,
         waist_row[lk.W_SLOTS + k] = ROLE_INDEX[role]
         waist_row[lk.W_AXES + 3 * k:lk.W_AXES + 3 * k + 3] = axis
     if len(waist) == 3:
-        waist_row[lk.W_PAIR:lk.W_PAIR + 5] = pair_constants(axes[0], axes[1], axes[2],
-                                                            *limits[roles[waist[1]]])
+        waist_row[lk.W_PAIR:lk.W_PAIR + lk.PAIR_SIZE] = pair_constants(
+            axes[0], axes[1], axes[2], *limits[roles[waist[1]]])
         v3 = _unit(np.cross(axes[2], [1.0, 0.0, 0.0]) if abs(axes[2][0]) < 0.9
                    else np.cross(axes[2], [0.0, 1.0, 0.0]))
         waist_row[lk.W_V3:lk.W_V3 + 3] = v3

@@ -686,32 +686,30 @@ def _chain_fit(root, mid, end, a, b):
     method on the sphere, in two tangent coordinates, from the measured middle point on the
     sphere (a fixed-point step where the Hessian is not positive definite)."""
     m = _on_sphere(root, mid, a)
+    inv_a = 1.0 / a
     for _ in range(LIMB_FIT_STEPS):
-        n = _mul(_sub(m, root), 1.0 / a)
+        n = _mul(_sub(m, root), inv_a)
         dv = _sub(end, m)
         r = _norm(dv)
         if not r > 0.0:
             break
-        u = _mul(dv, 1.0 / r)
+        inv_r = 1.0 / r
+        u = _mul(dv, inv_r)
         g = _sub(_mul(_sub(m, mid), 2.0), _mul(u, 2.0 * (r - b)))
-        k = (r - b) / r
-        helper = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
-        t1 = _cross(n, helper)
-        t1 = _mul(t1, 1.0 / _norm(t1))
-        t2 = _cross(n, t1)
-        # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term.
-        curvature = _dot(g, n) / a
-        u1, u2 = _dot(u, t1), _dot(u, t2)
-        h11 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u1 * u1 - curvature
-        h22 = 2.0 + 2.0 * k + 2.0 * (1.0 - k) * u2 * u2 - curvature
-        h12 = 2.0 * (1.0 - k) * u1 * u2
-        g1, g2 = _dot(g, t1), _dot(g, t2)
-        det = h11 * h22 - h12 * h12
-        if det > 0.0 and h11 > 0.0:
-            x1 = -(h22 * g1 - h12 * g2) / det
-            x2 = -(h11 * g2 - h12 * g1) / det
-            m = _on_sphere(root, _add(m, _add(_mul(t1, x1), _mul(t2, x2))), a)
-            if x1 * x1 + x2 * x2 < LIMB_FIT_STEP_M2:   # converged: the next step is rounding
+        k = (r - b) * inv_r
+        # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term,
+        # on the tangent plane: alpha I + beta w w^T with w = u's tangent part. Its inverse is
+        # Sherman-Morrison's (no tangent basis: no square root).
+        g_n = _dot(g, n)
+        alpha = 2.0 + 2.0 * k - g_n * inv_a
+        beta = 2.0 * (1.0 - k)
+        w = _sub(u, _mul(n, _dot(u, n)))
+        g_t = _sub(g, _mul(n, g_n))
+        along = alpha + beta * _dot(w, w)       # the eigenvalue along w; alpha across it
+        if alpha > 0.0 and along > 0.0:
+            x = _mul(_sub(g_t, _mul(w, beta * _dot(w, g_t) / along)), -1.0 / alpha)
+            m = _on_sphere(root, _add(m, x), a)
+            if _dot(x, x) < LIMB_FIT_STEP_M2:   # converged: the next step is rounding
                 break
         else:
             m = _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a)
@@ -740,9 +738,19 @@ def _leg_plane(hip, knee, ankle, x):
     e2 = _cross(x, e1)
     k1, k2, a1, a2 = _dot(kp, e1), _dot(kp, e2), _dot(ap, e1), _dot(ap, e2)
     sxx, syy, sxy = k1 * k1 + a1 * a1, k2 * k2 + a2 * a2, k1 * k2 + a1 * a2
-    # The in-plane direction (of the larger eigenvalue) at angle phi from e1.
-    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-    n = _add(_mul(e1, -math.sin(phi)), _mul(e2, math.cos(phi)))
+    # The in-plane direction (of the larger eigenvalue) at angle phi from e1, phi half of
+    # atan2(y, x): its cosine and sine by the half-angle formulas (tan phi = y / (r + x)
+    # = (r - x) / y), with atan2's answers for signed zeros.
+    x, y = sxx - syy, 2.0 * sxy
+    r = math.sqrt(x * x + y * y)
+    if 0.0 < r < math.inf:
+        c, s = (r + x, y) if x >= 0.0 else (abs(y), math.copysign(r - x, y))
+        length = math.sqrt(c * c + s * s)
+        c, s = c / length, s / length
+    else:
+        phi = 0.5 * math.atan2(y, x)
+        c, s = math.cos(phi), math.sin(phi)
+    n = _add(_mul(e1, -s), _mul(e2, c))
     return _sub(knee, _mul(n, _dot(n, rk))), _sub(ankle, _mul(n, _dot(n, ra)))
 
 
@@ -1171,7 +1179,8 @@ _HAND_OPEN, _HAND_CLOSED = 2, 3        # Kinect HandState
 T_FRAMES = 0                           # frames seen
 T_FACE = 1                             # the last head yaw and pitch from the face (2)
 T_HANDS = 3                            # the last hand openings (2)
-T_LINKS = 5
+T_TURN = 5                             # cos and sin of turn_rad (set at the first frame)
+T_LINKS = 7
 
 
 def target_state_size(n_links: int, n_columns: int) -> int:
@@ -1221,6 +1230,8 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
     """
     first = tstate[T_FRAMES] == 0.0
     tstate[T_FRAMES] += 1.0
+    if first:          # the link-turn test's constants, once (turn_rad is fixed)
+        tstate[T_TURN], tstate[T_TURN + 1] = math.cos(turn_rad), math.sin(turn_rad)
     for i in range(N_CANONICAL):
         held_out[i] = False
     for side in range(2):
@@ -1241,7 +1252,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
     n_links = len(link_a)
     # Which links turned fast, as bits (a frame allocates nothing); more than 64 links: none.
     fast = 0
-    cos_turn, sin_turn = math.cos(turn_rad), math.sin(turn_rad)
+    cos_turn, sin_turn = tstate[T_TURN], tstate[T_TURN + 1]
     for li in range(n_links):
         v = _sub(_v(p, link_b[li]), _v(p, link_a[li]))
         length = _norm(v)
@@ -1259,7 +1270,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
     for c in range(len(canon)):
         j = canon[c]
         allow = first or kind[c] == KIND_HAND
-        if not allow and not (kind[c] == KIND_HEAD and use_face):
+        if fast != 0 and not allow and not (kind[c] == KIND_HEAD and use_face):
             for m in range(joint_links.shape[1]):     # by index: a row view costs refcounts
                 li = joint_links[j, m]
                 if li >= 0 and li < 64 and (fast >> li) & 1:
