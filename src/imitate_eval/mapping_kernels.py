@@ -679,41 +679,68 @@ def _on_sphere(centre, point, radius):
     return _add(centre, _mul(d, radius / length))
 
 
-@_compiled()
-def _chain_fit(root, mid, end, a, b):
-    """The middle point ``m`` at ``a`` from ``root`` minimising ``|m - mid|^2 +
-    (|end - m| - b)^2`` (the end point then at ``b`` from ``m``, nearest ``end``): Newton's
-    method on the sphere, in two tangent coordinates, from the measured middle point on the
-    sphere (a fixed-point step where the Hessian is not positive definite)."""
-    m = _on_sphere(root, mid, a)
+@_compiled(inline="always")
+def _chain_step(m, chain):
+    """One step of the limb fit (:func:`_chain_fits`) of ``chain`` from its middle point ``m``:
+    ``(the next m, whether the fit ends)``."""
+    _, root, mid, end, a, b = chain
     inv_a = 1.0 / a
+    n = _mul(_sub(m, root), inv_a)
+    dv = _sub(end, m)
+    r = _norm(dv)
+    if not r > 0.0:
+        return m, True
+    inv_r = 1.0 / r
+    u = _mul(dv, inv_r)
+    g = _sub(_mul(_sub(m, mid), 2.0), _mul(u, 2.0 * (r - b)))
+    k = (r - b) * inv_r
+    # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term, on
+    # the tangent plane: alpha I + beta w w^T with w = u's tangent part. Its inverse is
+    # Sherman-Morrison's (no tangent basis: no square root).
+    g_n = _dot(g, n)
+    alpha = 2.0 + 2.0 * k - g_n * inv_a
+    beta = 2.0 * (1.0 - k)
+    w = _sub(u, _mul(n, _dot(u, n)))
+    g_t = _sub(g, _mul(n, g_n))
+    along = alpha + beta * _dot(w, w)       # the eigenvalue along w; alpha across it
+    if alpha > 0.0 and along > 0.0:
+        x = _mul(_sub(_mul(g_t, along), _mul(w, beta * _dot(w, g_t))), -1.0 / (alpha * along))
+        # Converged where the step is this short: the next one would be rounding.
+        return _on_sphere(root, _add(m, x), a), _dot(x, x) < LIMB_FIT_STEP_M2
+    return _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a), False
+
+
+@_compiled(inline="always")
+def _chain_start(chain):
+    fit, root, mid, _, a, _ = chain
+    return (_on_sphere(root, mid, a), False) if fit else (mid, True)
+
+
+@_compiled()
+def _chain_fits(c0, c1, c2, c3):
+    """The limb fit of the four chains ``c = (fit, root, mid, end, a, b)``: for each to fit,
+    the middle point ``m`` at ``a`` from ``root`` minimising ``|m - mid|^2 + (|end - m| -
+    b)^2`` (the end point then at ``b`` from ``m``, nearest ``end``), by Newton's method on the
+    sphere from the measured middle point on the sphere (a fixed-point step where the Hessian is
+    not positive definite); the others keep ``mid``. The chains take their steps in turn: they
+    are independent, so the processor overlaps one chain's square roots and divisions with the
+    others' (each chain's arithmetic is its own, whatever the others do)."""
+    m0, d0 = _chain_start(c0)
+    m1, d1 = _chain_start(c1)
+    m2, d2 = _chain_start(c2)
+    m3, d3 = _chain_start(c3)
     for _ in range(LIMB_FIT_STEPS):
-        n = _mul(_sub(m, root), inv_a)
-        dv = _sub(end, m)
-        r = _norm(dv)
-        if not r > 0.0:
+        if d0 and d1 and d2 and d3:
             break
-        inv_r = 1.0 / r
-        u = _mul(dv, inv_r)
-        g = _sub(_mul(_sub(m, mid), 2.0), _mul(u, 2.0 * (r - b)))
-        k = (r - b) * inv_r
-        # Euclidean Hessian 2 I + 2 u u^T + 2 k (I - u u^T), less the sphere's curvature term,
-        # on the tangent plane: alpha I + beta w w^T with w = u's tangent part. Its inverse is
-        # Sherman-Morrison's (no tangent basis: no square root).
-        g_n = _dot(g, n)
-        alpha = 2.0 + 2.0 * k - g_n * inv_a
-        beta = 2.0 * (1.0 - k)
-        w = _sub(u, _mul(n, _dot(u, n)))
-        g_t = _sub(g, _mul(n, g_n))
-        along = alpha + beta * _dot(w, w)       # the eigenvalue along w; alpha across it
-        if alpha > 0.0 and along > 0.0:
-            x = _mul(_sub(g_t, _mul(w, beta * _dot(w, g_t) / along)), -1.0 / alpha)
-            m = _on_sphere(root, _add(m, x), a)
-            if _dot(x, x) < LIMB_FIT_STEP_M2:   # converged: the next step is rounding
-                break
-        else:
-            m = _on_sphere(root, _mul(_add(mid, _sub(end, _mul(u, b))), 0.5), a)
-    return m
+        if not d0:
+            m0, d0 = _chain_step(m0, c0)
+        if not d1:
+            m1, d1 = _chain_step(m1, c1)
+        if not d2:
+            m2, d2 = _chain_step(m2, c2)
+        if not d3:
+            m3, d3 = _chain_step(m3, c3)
+    return m0, m1, m2, m3
 
 
 @_compiled()
@@ -763,7 +790,7 @@ def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
     A bone is rigid, so a measured bone length that differs from its running mean is error:
     the middle and end points are moved to the nearest points (least squares over both) at
     which the bones have their running lengths, the root fixed (the torso template's point with
-    ``P_LIMB_ANCHOR``; :func:`_chain_fit`). A middle or end point whose bone changed by more
+    ``P_LIMB_ANCHOR``; :func:`_chain_fits`). A middle or end point whose bone changed by more
     than ``P_LIMB_OUTLIER`` since the last plausible frame is a leaping error (a bone keeps its
     length, and Kinect's slow, pose-dependent errors change it gradually): it is left out (NaN,
     the angles it decides keep their values) and its bone's mean is not updated; lengths
@@ -776,52 +803,77 @@ def _limb_points(p, q, t, variant, params, state, out, x_left, x_right):
         return p
     for j in range(p.shape[0]):
         out[j, 0], out[j, 1], out[j, 2] = p[j, 0], p[j, 1], p[j, 2]
+    # The chains are independent (their own points and state): each is prepared, then the four
+    # are fitted together.
+    c0 = _chain_input(0, p, q, t, params, state, out, x_left)
+    c1 = _chain_input(1, p, q, t, params, state, out, x_right)
+    c2 = _chain_input(2, p, q, t, params, state, out, x_left)
+    c3 = _chain_input(3, p, q, t, params, state, out, x_right)
+    m0, m1, m2, m3 = _chain_fits(c0, c1, c2, c3)
+    _put_chain(out, 0, c0, m0)
+    _put_chain(out, 1, c1, m1)
+    _put_chain(out, 2, c2, m2)
+    _put_chain(out, 3, c3, m3)
+    return out
+
+
+@_compiled(inline="always")
+def _chain_input(c, p, q, t, params, state, out, x):
+    """Chain ``c`` of :func:`_limb_points` up to its fit (the root, a leaping point left out,
+    the running lengths, the leg plane with the lower torso's forward axis ``x``): ``(fit,
+    root, mid, end, a, b)`` for :func:`_chain_fits`."""
     tau, outlier = params[P_LIMB_TAU], params[P_LIMB_OUTLIER]
     anchored = params[P_LIMB_ANCHOR] != 0.0
-    for c in range(4):
-        root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
-        st = state[S_LIMB + LIMB_STATE * c:S_LIMB + LIMB_STATE * (c + 1)]
-        root = _v(q, root_j) if anchored and _finite3(_v(q, root_j)) else _v(p, root_j)
-        mid, end = _v(p, mid_j), _v(p, end_j)
-        if anchored:
-            out[root_j, 0], out[root_j, 1], out[root_j, 2] = root
-        have_mid = _finite3(root) and _finite3(mid)
-        have_end = _finite3(end) and _finite3(mid)
-        len1 = _norm(_sub(mid, root)) if have_mid else NAN
-        len2 = _norm(_sub(end, mid)) if have_end else NAN
-        # Lengths not confirmed for a while (a new demonstrator, a long gap) are measured anew.
-        seen = st[0] > 0.0 and t - st[1] <= LIMB_RESTART_S
-        # A leap: the bone's length off both its running mean and its last plausible value
-        # (a length that drifts away stays near its last value and is the demonstrator's).
-        mid_ok = have_mid and (not seen or abs(len1 - st[4]) <= outlier
-                               or abs(len1 - st[2]) <= outlier)
-        # A leaping middle point also stretches the second bone: judge the end only with it.
-        end_ok = have_end and mid_ok and (not seen or abs(len2 - st[5]) <= outlier
-                                          or abs(len2 - st[3]) <= outlier)
-        if have_mid and not mid_ok:
-            out[mid_j, 0] = out[mid_j, 1] = out[mid_j, 2] = NAN
-        if have_end and not end_ok and mid_ok:
-            out[end_j, 0] = out[end_j, 1] = out[end_j, 2] = NAN
-        if not (mid_ok and end_ok):
-            continue
-        # Both bones measured and plausible: the running lengths, then the fit.
-        st[4], st[5] = len1, len2
-        if not seen:
-            st[0], st[1], st[2], st[3] = 1.0, t, len1, len2
-        else:
-            dt = max(t - st[1], 0.0)
-            st[0] += 1.0
-            st[1] = t
-            beta = max(dt / (tau + dt), 1.0 / st[0])
-            st[2] += beta * (len1 - st[2])
-            st[3] += beta * (len2 - st[3])
-        if c >= 2 and params[P_LEG_PLANE] != 0.0:
-            mid, end = _leg_plane(root, mid, end, x_left if c == 2 else x_right)
-        m = _chain_fit(root, mid, end, st[2], st[3])
-        e = _on_sphere(m, end, st[3])
+    root_j, mid_j, end_j = LIMB_CHAINS[c, 0], LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
+    st = state[S_LIMB + LIMB_STATE * c:S_LIMB + LIMB_STATE * (c + 1)]
+    root = _v(q, root_j) if anchored and _finite3(_v(q, root_j)) else _v(p, root_j)
+    mid, end = _v(p, mid_j), _v(p, end_j)
+    if anchored:
+        out[root_j, 0], out[root_j, 1], out[root_j, 2] = root
+    have_mid = _finite3(root) and _finite3(mid)
+    have_end = _finite3(end) and _finite3(mid)
+    len1 = _norm(_sub(mid, root)) if have_mid else NAN
+    len2 = _norm(_sub(end, mid)) if have_end else NAN
+    # Lengths not confirmed for a while (a new demonstrator, a long gap) are measured anew.
+    seen = st[0] > 0.0 and t - st[1] <= LIMB_RESTART_S
+    # A leap: the bone's length off both its running mean and its last plausible value
+    # (a length that drifts away stays near its last value and is the demonstrator's).
+    mid_ok = have_mid and (not seen or abs(len1 - st[4]) <= outlier
+                           or abs(len1 - st[2]) <= outlier)
+    # A leaping middle point also stretches the second bone: judge the end only with it.
+    end_ok = have_end and mid_ok and (not seen or abs(len2 - st[5]) <= outlier
+                                      or abs(len2 - st[3]) <= outlier)
+    if have_mid and not mid_ok:
+        out[mid_j, 0] = out[mid_j, 1] = out[mid_j, 2] = NAN
+    if have_end and not end_ok and mid_ok:
+        out[end_j, 0] = out[end_j, 1] = out[end_j, 2] = NAN
+    if not (mid_ok and end_ok):
+        return False, root, mid, end, 0.0, 0.0
+    # Both bones measured and plausible: the running lengths, then the fit.
+    st[4], st[5] = len1, len2
+    if not seen:
+        st[0], st[1], st[2], st[3] = 1.0, t, len1, len2
+    else:
+        dt = max(t - st[1], 0.0)
+        st[0] += 1.0
+        st[1] = t
+        beta = max(dt / (tau + dt), 1.0 / st[0])
+        st[2] += beta * (len1 - st[2])
+        st[3] += beta * (len2 - st[3])
+    if c >= 2 and params[P_LEG_PLANE] != 0.0:
+        mid, end = _leg_plane(root, mid, end, x)
+    return True, root, mid, end, st[2], st[3]
+
+
+@_compiled(inline="always")
+def _put_chain(out, c, chain, m):
+    """A fitted chain's middle point ``m`` and its end point (at ``b`` from ``m``, nearest the
+    measured end) into ``out``."""
+    fit, _, _, end, _, b = chain
+    if fit:
+        mid_j, end_j = LIMB_CHAINS[c, 1], LIMB_CHAINS[c, 2]
         out[mid_j, 0], out[mid_j, 1], out[mid_j, 2] = m
-        out[end_j, 0], out[end_j, 1], out[end_j, 2] = e
-    return out
+        out[end_j, 0], out[end_j, 1], out[end_j, 2] = _on_sphere(m, end, b)
 
 
 #: A bone-length residual beyond this many running standard deviations counts at this many in
