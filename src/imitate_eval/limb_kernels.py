@@ -282,7 +282,7 @@ def _cos_sin_if(value, angle, c, s):
     return math.cos(value), math.sin(value)
 
 
-@_compiled()
+@_compiled(inline="always")
 def _rotation_cols(frame, a1, c1, s1, a2, c2, s2):
     """``frame R(a1, t1) R(a2, t2)`` (axes in the frame's own components), from the angles'
     cosines and sines."""
@@ -439,7 +439,7 @@ def _limb(p, parent, row, block, params, state, angles, weights, frames_out):
     _ankles(row, angles, weights)
 
 
-@_compiled()
+@_compiled(inline="always")
 def _ankles(row, angles, weights):
     """The feet level: each ankle joint from the leg's angles (``L_ANKLE`` rule)."""
     rule = int(row[L_ANKLE])

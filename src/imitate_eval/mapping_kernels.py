@@ -757,8 +757,8 @@ def _leg_plane(hip, knee, ankle, x):
     ap = _sub(ra, _mul(x, _dot(x, ra)))
     # The plane's normal n (perpendicular to x) minimises (n . kp)^2 + (n . ap)^2: the
     # eigenvector of the smaller eigenvalue of kp kp^T + ap ap^T in the plane normal to x.
-    e1 = ap if _norm(ap) > _norm(kp) else kp
-    length = _norm(e1)
+    ap2, kp2 = _dot(ap, ap), _dot(kp, kp)
+    e1, length = (ap, math.sqrt(ap2)) if ap2 > kp2 else (kp, math.sqrt(kp2))
     if not length > 1e-9:
         return knee, ankle
     e1 = _mul(e1, 1.0 / length)
@@ -1314,8 +1314,13 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         base = T_LINKS + 4 * li
         if tstate[base + 3] != 0.0 and li < 64:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            if _turned_more(_norm(_cross(u, before)), _dot(u, before), turn_rad, cos_turn,
-                            sin_turn):
+            cosine = _dot(u, before)
+            # Beyond the margin the cosine alone decides as atan2 would (it falls on [0, pi]
+            # and the unit vectors' rounding is far smaller); nearer, the sine test.
+            if cosine < cos_turn - _TURN_MARGIN:
+                fast |= 1 << li
+            elif cosine <= cos_turn + _TURN_MARGIN and _turned_more(
+                    _norm(_cross(u, before)), cosine, turn_rad, cos_turn, sin_turn):
                 fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
