@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from imitate_eval import report
 from imitate_eval.cli import app
 from imitate_eval.config import Config, MappingConfig
+from imitate_eval.contacts import LIMIT_VIOLATION_RAD
 from imitate_eval.limbs import solution_ranges
 from imitate_eval.mapping import PER_FRAME_RULES, AngleRules, galvvj_angles, map_session
 from imitate_eval.pipeline import angle_error, run_pipeline
@@ -157,7 +158,10 @@ def test_full_run_balances_on_the_robots_own_soles(robot, runs, program, mode):
     for k, joint in enumerate(robot.joint_names):
         if f"robot_{joint}" in result.frames:
             values = result.frames[f"robot_{joint}"]
-            assert values.between(robot.lower_rad[k] - 1e-6, robot.upper_rad[k] + 1e-6).all()
+            # The QP lets a joint reach JOINT_LIMIT_TOL_RAD beyond its limit, that bound itself
+            # rounded: a violation is beyond it by more than rounding (contacts.py's rule).
+            assert values.between(robot.lower_rad[k] - LIMIT_VIOLATION_RAD,
+                                  robot.upper_rad[k] + LIMIT_VIOLATION_RAD).all()
 
 
 @pytest.mark.parametrize("program", ["experiment1", "walk"])
