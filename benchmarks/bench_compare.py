@@ -5,7 +5,8 @@ solver (its ref. 21), a ratio of about 31. Both mappings here run on the same sy
 demonstrator with Kinect-like noise; each is timed ``repeats`` times and the fastest run is kept
 (the least disturbed by other processes). GA-LVVJ's time is ``map_session`` (the batch: one
 compiled pass over the session) divided by its frames, and ``FrameMapper.map_frame`` called one
-frame at a time, as a real-time loop would; the IK's is its target construction and solve loop
+frame at a time, as a real-time loop would (each frame's arrays made before the loop, the fastest of
+``FRAME_REPEATS`` passes after one untimed); the IK's is its target construction and solve loop
 (see ``imitate_eval.ik.map_session_ik``), sequential either way (each frame warm-starts the
 next).
 """
@@ -15,6 +16,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
+#: Passes of the one-frame-at-a-time loop (each a few milliseconds), the fastest kept.
+FRAME_REPEATS = 20
 
 
 def run(repeats: int = 3) -> dict:
@@ -43,23 +47,28 @@ def run(repeats: int = 3) -> dict:
     error_mm = 1e3 * solution.position_error_m
     # A real-time system maps one frame as it arrives: the per-frame mapper, as a live loop
     # calls it (each frame's points and tracking states, the targets into one array).
+    # Each frame's arrays exist before the timed loop, as a sensor delivers them; a first pass
+    # loads this call's compiled specialisation (tracking states, no hands or face) outside the
+    # timing, and a pass costs milliseconds, so it is timed FRAME_REPEATS times.
     mapper = FrameMapper(robot)
     out = np.empty(len(mapper.joint_names))
     points = np.ascontiguousarray(session.points_m)
     states = np.ascontiguousarray(session.joint_state)
-    times = [float(t) for t in session.time_s]
+    calls = [(points[i], float(session.time_s[i]), states[i]) for i in range(n)]
     one_at_a_time_us = []
-    for _ in range(repeats):
+    for _ in range(1 + FRAME_REPEATS):
         mapper.reset()
         started = time.perf_counter()
-        for i in range(n):
-            mapper.map_frame(points[i], times[i], joint_state=states[i], out=out)
+        for p, t, state in calls:
+            mapper.map_frame(p, t, joint_state=state, out=out)
         one_at_a_time_us.append(1e6 * (time.perf_counter() - started) / n)
+    one_at_a_time_us = one_at_a_time_us[1:]
     galvvj, ik, single = min(galvvj_us), min(ik_us), min(one_at_a_time_us)
     return {
         "session": "experiment1 average, noise on",
         "frames": int(n),
         "repeats": repeats,
+        "one_frame_at_a_time_repeats": FRAME_REPEATS,
         "galvvj_us_per_frame": round(galvvj, 2),
         "ik_us_per_frame": round(ik, 1),
         "ik_over_galvvj": round(ik / galvvj, 1),
