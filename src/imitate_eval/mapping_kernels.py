@@ -1265,11 +1265,18 @@ _TURN_MARGIN = 1e-9
 
 
 @_compiled(inline="always")
-def _turned_more(sine, cosine, limit, cos_limit, sin_limit):
-    """``atan2(sine, cosine) > limit`` (``sine >= 0``, unit vectors' sine and cosine, ``limit``
-    in [0, pi]) mostly without the arc tangent: the sign of ``sin(angle - limit)``, which is
-    positive exactly where the angle (in [0, pi]) exceeds the limit. Within
-    :data:`_TURN_MARGIN` of 0 the arc tangent itself decides, so the answer is atan2's."""
+def _turned_more(u, before, limit, cos_limit, sin_limit):
+    """``atan2(|u x before|, u . before) > limit`` (unit vectors, ``limit`` in [0, pi]) mostly
+    without the arc tangent: beyond :data:`_TURN_MARGIN` of ``cos(limit)`` the cosine alone
+    decides (the angle falls on [0, pi], where the cosine decreases); nearer, the sign of
+    ``sin(angle - limit)``, which is positive exactly where the angle exceeds the limit; within
+    the margin of 0 of that too, the arc tangent itself, so the answer is atan2's."""
+    cosine = _dot(u, before)
+    if cosine < cos_limit - _TURN_MARGIN:
+        return True
+    if cosine > cos_limit + _TURN_MARGIN:
+        return False
+    sine = _norm(_cross(u, before))
     d = sine * cos_limit - cosine * sin_limit
     if d > _TURN_MARGIN:
         return True
@@ -1328,13 +1335,7 @@ def targets_step(angles, p, face, hands, use_face, canon, sign, offset, lower, u
         base = T_LINKS + 4 * li
         if tstate[base + 3] != 0.0 and li < 64:
             before = (tstate[base], tstate[base + 1], tstate[base + 2])
-            cosine = _dot(u, before)
-            # Beyond the margin the cosine alone decides as atan2 would (it falls on [0, pi]
-            # and the unit vectors' rounding is far smaller); nearer, the sine test.
-            if cosine < cos_turn - _TURN_MARGIN:
-                fast |= 1 << li
-            elif cosine <= cos_turn + _TURN_MARGIN and _turned_more(
-                    _norm(_cross(u, before)), cosine, turn_rad, cos_turn, sin_turn):
+            if _turned_more(u, before, turn_rad, cos_turn, sin_turn):
                 fast |= 1 << li
         tstate[base], tstate[base + 1], tstate[base + 2], tstate[base + 3] = u[0], u[1], u[2], 1.0
     previous_targets = tstate[T_LINKS + 4 * n_links:]
