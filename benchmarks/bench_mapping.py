@@ -160,10 +160,17 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
     """``FrameMapper.map_frame`` one frame at a time, as a live loop calls it (points, tracking
     states, hand states and face angles of each frame, the targets written into one array),
     against ``map_session`` on the same frames: microseconds per frame and the largest
-    difference between the two (they run the same compiled step)."""
+    difference between the two (they run the same compiled step).
+
+    The one-frame passes (both settings), the plain Python formulas and the machine's reference
+    product (``bench_balance.reference_matvec_us``'s 12 x 31 matrix-vector product) are timed
+    in turn within each of ``passes`` rounds, the fastest of each kept: a machine that slows
+    down for a while (a shared host) slows them alike, and the reference printed beside them
+    says how fast the machine ran."""
     from imitate_eval.config import Config, MappingConfig
     from imitate_eval.mapping import FrameMapper, map_session
     from imitate_eval.robot import load_robot
+    from imitate_eval.simulate import _single_threaded_blas
 
     robot = load_robot("nao")
     session = _frame_session()
@@ -174,7 +181,12 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
     face = (None if session.face_angles_rad is None
             else np.ascontiguousarray(session.face_angles_rad))
     times = [float(t) for t in session.time_s]
+    # Each frame's arrays exist before the timed loop, as a sensor delivers them: what is
+    # timed is the calls (and the loop around them), not the slicing of a session array.
+    calls = [(points[k], times[k], states[k], hands[k], None if face is None else face[k])
+             for k in range(n)]
     figures: dict = {"session": FRAME_SESSION, "frames": int(n), "passes": passes}
+    timed = {}
     for label, config in (("default", Config()),
                           ("none", Config(mapping=MappingConfig(temporal_filter="none")))):
         batch = map_session(session, robot, config)
@@ -182,12 +194,7 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
         out = np.empty(len(mapper.joint_names))
         mapped = np.empty((n, len(out)))
 
-        # Each frame's arrays exist before the timed loop, as a sensor delivers them: what is
-        # timed is the calls (and the loop around them), not the slicing of a session array.
-        calls = [(points[k], times[k], states[k], hands[k], None if face is None else face[k])
-                 for k in range(n)]
-
-        def one_pass(mapper=mapper, out=out, calls=calls) -> None:
+        def one_pass(mapper=mapper, out=out) -> None:
             mapper.reset()
             for p, t, state, hand, face_k in calls:
                 mapper.map_frame(p, t, joint_state=state, hand_state=hand,
@@ -197,11 +204,11 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
         for k, (p, t, state, hand, face_k) in enumerate(calls):
             mapped[k] = mapper.map_frame(p, t, joint_state=state, hand_state=hand,
                                          face_angles_rad=face_k, out=out)
-        per_frame_us = 1e6 * _best_of(one_pass, passes) / n
+        one_pass()      # untimed: the call's compiled specialisation is loaded
+        timed[label] = one_pass
         batch_us = min(map_session(session, robot, config).mapping_us_per_frame
                        for _ in range(passes))
         figures[label] = {
-            "frame_mapper_us_per_frame": round(per_frame_us, 2),
             "map_session_us_per_frame": round(batch_us, 2),
             "max_difference_rad": float(np.max(np.abs(mapped - batch.target_rad))),
         }
@@ -214,10 +221,31 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
         for p in frames:
             _angles_one_frame(p)
 
-    figures["python_plain_formulas_us_per_frame"] = round(
-        1e6 * _best_of(python_pass, passes) / n, 2)
+    a, x = np.ones((12, 31)), np.ones(31)
+
+    def reference_block() -> None:
+        for _ in range(REFERENCE_CALLS):
+            a @ x
+
+    timed["python"] = python_pass
+    timed["reference"] = reference_block
+    best = dict.fromkeys(timed, math.inf)
+    with _single_threaded_blas():
+        for _ in range(passes):
+            for name, function in timed.items():
+                started = time.perf_counter()
+                function()
+                best[name] = min(best[name], time.perf_counter() - started)
+    for label in ("default", "none"):
+        figures[label]["frame_mapper_us_per_frame"] = round(1e6 * best[label] / n, 2)
+    figures["python_plain_formulas_us_per_frame"] = round(1e6 * best["python"] / n, 2)
+    figures["reference_matvec_us"] = round(1e6 * best["reference"] / REFERENCE_CALLS, 3)
     figures["target_us_per_frame"] = 5.0
     return figures
+
+
+#: Calls of the reference product per round of :func:`frame_mapper_figures`.
+REFERENCE_CALLS = 2000
 
 
 def run() -> dict:
@@ -227,7 +255,8 @@ def run() -> dict:
           f"with temporal_filter = none), map_session "
           f"{per_frame['default']['map_session_us_per_frame']:.2f} us/frame, largest difference "
           f"{per_frame['default']['max_difference_rad']:.1e} rad; plain formulas in Python "
-          f"{per_frame['python_plain_formulas_us_per_frame']:.1f} us/frame")
+          f"{per_frame['python_plain_formulas_us_per_frame']:.1f} us/frame; the reference "
+          f"12 x 31 product {per_frame['reference_matvec_us']:.2f} us in the same rounds")
     # Independent random poses, one per frame: the per-frame formulas (temporal_filter =
     # "none"), which the plain Python loop implements too.
     points = _frames(N_FRAMES)
