@@ -11,6 +11,8 @@ process is descheduled on a shared machine is not counted), the fastest of ``ROU
 * the whole step in a compiled loop with parts switched off by their parameters;
 * a call from Python of an empty compiled function with ``robot_frame_step``'s arguments, and
   ``map_frame`` itself, as a live loop calls it (what the step costs beyond its arithmetic).
+* ``bench_balance``'s reference 12 x 31 matrix-vector product, in the same rounds (us a call):
+  how fast the machine ran, for comparing runs of other days.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from imitate_eval.config import Config, MappingConfig
 from imitate_eval.kernel_views import as_rows, borrowed
 from imitate_eval.mapping import FrameMapper
 from imitate_eval.robot import load_robot
+from imitate_eval.simulate import _single_threaded_blas
 
 PASSES = 200
 ROUNDS = 7
@@ -167,7 +170,17 @@ def main() -> None:
 
         measures["empty compiled call from Python, the same arguments"] = (empty_pass, 30)
         measures["FrameMapper.map_frame in a Python loop"] = (mapper_pass, 30)
-        us = _fastest_us(measures, n)
+        a, x = np.ones((12, 31)), np.ones(31)
+
+        def reference_pass(passes, a=a, x=x):
+            # bench_balance's reference 12 x 31 product, n calls a pass: its figure below is
+            # us per call, the machine's speed in these rounds.
+            for _ in range(passes * n):
+                a @ x
+
+        measures["reference 12 x 31 product (us a call)"] = (reference_pass, 10)
+        with _single_threaded_blas():
+            us = _fastest_us(measures, n)
         print(f"[{label}] the compiled step in a compiled loop: {us.pop('whole'):.2f}")
         before = 0.0
         for part in PARTS:
