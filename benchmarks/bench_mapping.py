@@ -140,6 +140,8 @@ def _best_of(function, repeats: int) -> float:
 #: by other processes on a shared machine).
 FRAME_PASSES = 20
 FRAME_SESSION = "wave_average"
+#: Calls of the reference product per round of :func:`frame_mapper_figures`.
+REFERENCE_CALLS = 2000
 
 
 def _frame_session():
@@ -242,10 +244,6 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
     figures["reference_matvec_us"] = round(1e6 * best["reference"] / REFERENCE_CALLS, 3)
     figures["target_us_per_frame"] = 5.0
     return figures
-
-
-#: Calls of the reference product per round of :func:`frame_mapper_figures`.
-REFERENCE_CALLS = 2000
 
 
 def run() -> dict:
