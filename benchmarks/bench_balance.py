@@ -161,12 +161,34 @@ def _per_call_us(function, repeats: int = 300) -> float:
     return (time.perf_counter() - started) / repeats * 1e6
 
 
+def _reference_operands():
+    """The reference 12 x 31 matrix and vector (the size of the contact rows)."""
+    return np.ones((12, 31)), np.ones(31)
+
+
 def reference_matvec_us() -> float:
     """Best of five timings of a 12 x 31 matrix-vector product (the size of the contact rows),
     single-threaded BLAS: the machine's speed at the moment of a run."""
-    a, x = np.ones((12, 31)), np.ones(31)
+    a, x = _reference_operands()
     with _single_threaded_blas():
         return min(_per_call_us(lambda: a @ x, 20000) for _ in range(5))
+
+
+def reference_product(calls: int):
+    """A function that makes ``calls`` calls of the reference product, each as
+    :func:`reference_matvec_us` times it (a call of a function computing ``a @ x``), so that its
+    time over ``calls`` is the same figure: the machine's speed, timed in turn with other
+    measures (under single-threaded BLAS, as they are)."""
+    a, x = _reference_operands()
+
+    def product():
+        return a @ x
+
+    def products() -> None:
+        for _ in range(calls):
+            product()
+
+    return products
 
 
 def _paths(result) -> dict:

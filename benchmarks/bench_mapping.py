@@ -165,10 +165,12 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
     difference between the two (they run the same compiled step).
 
     The one-frame passes (both settings), the plain Python formulas and the machine's reference
-    product (``bench_balance.reference_matvec_us``'s 12 x 31 matrix-vector product) are timed
+    product (``bench_balance.reference_product``, a 12 x 31 matrix-vector product) are timed
     in turn within each of ``passes`` rounds, the fastest of each kept: a machine that slows
     down for a while (a shared host) slows them alike, and the reference printed beside them
     says how fast the machine ran."""
+    from bench_balance import reference_product
+
     from imitate_eval.config import Config, MappingConfig
     from imitate_eval.mapping import FrameMapper, map_session
     from imitate_eval.robot import load_robot
@@ -223,14 +225,8 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
         for p in frames:
             _angles_one_frame(p)
 
-    a, x = np.ones((12, 31)), np.ones(31)
-
-    def reference_block() -> None:
-        for _ in range(REFERENCE_CALLS):
-            a @ x
-
     timed["python"] = python_pass
-    timed["reference"] = reference_block
+    timed["reference"] = reference_product(REFERENCE_CALLS)
     best = dict.fromkeys(timed, math.inf)
     with _single_threaded_blas():
         for _ in range(passes):

@@ -121,6 +121,7 @@ def main() -> None:
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_balance import reference_product
     from bench_mapping import _frame_session
 
     session = _frame_session()
@@ -170,13 +171,13 @@ def main() -> None:
 
         measures["empty compiled call from Python, the same arguments"] = (empty_pass, 30)
         measures["FrameMapper.map_frame in a Python loop"] = (mapper_pass, 30)
-        a, x = np.ones((12, 31)), np.ones(31)
+        # bench_balance's reference product, n calls a pass: its figure below is us per call,
+        # the machine's speed in these rounds.
+        product = reference_product(n)
 
-        def reference_pass(passes, a=a, x=x):
-            # bench_balance's reference 12 x 31 product, n calls a pass: its figure below is
-            # us per call, the machine's speed in these rounds.
-            for _ in range(passes * n):
-                a @ x
+        def reference_pass(passes, product=product):
+            for _ in range(passes):
+                product()
 
         measures["reference 12 x 31 product (us a call)"] = (reference_pass, 10)
         with _single_threaded_blas():
