@@ -4,7 +4,9 @@
 :class:`imitate_eval.mapping.FrameMapper` as a live loop would (each frame's points, tracking
 states, hand states and face angles; the targets into one array), with the default filters and
 with ``temporal_filter = "none"``, and the same session through ``map_session``: microseconds
-per frame (fastest of ``FRAME_PASSES`` passes) and the largest difference between the two.
+per frame and the largest difference between the two. The one-frame passes are timed in
+``FRAME_ROUNDS`` rounds spread over ``FRAME_WINDOW_S`` seconds (the fastest and the median
+reported), ``map_session`` as the fastest of ``BATCH_PASSES`` runs.
 
 ``run()`` also poses 100,000 random frames inside NAO's limits (synth.pose_points, non-rigid
 torso, random body orientation) and times :func:`imitate_eval.mapping.galvvj_angles` with the
@@ -138,7 +140,16 @@ def _best_of(function, repeats: int) -> float:
 
 #: Passes over the session for the per-frame figures; the fastest is kept (the least disturbed
 #: by other processes on a shared machine).
-FRAME_PASSES = 20
+#: Rounds of the one-frame figures, spread evenly over ``FRAME_WINDOW_S`` seconds of wall time.
+#: The machines this runs on are shared: measured on one, everything it runs (this step, a plain
+#: Python loop, the reference product) takes 1.5 to 3.5 times as long for seconds to a minute
+#: at a time. Rounds spread over a minute sample its uncontended stretches; the fastest round
+#: is what the step itself costs, the median what a loop on the busy machine saw (Python's
+#: timeit takes the minimum for the same reason: slower repeats are other processes' doing).
+FRAME_ROUNDS = 60
+FRAME_WINDOW_S = 60.0
+#: Runs of ``map_session`` on the session (the batch path's figure: the fastest).
+BATCH_PASSES = 20
 FRAME_SESSION = "wave_average"
 #: Calls of the reference product per round of :func:`frame_mapper_figures`.
 REFERENCE_CALLS = 2000
@@ -158,7 +169,7 @@ def _frame_session():
     return synthesize("wave", "average", seed=3).session
 
 
-def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
+def frame_mapper_figures(rounds: int = FRAME_ROUNDS, window_s: float = FRAME_WINDOW_S) -> dict:
     """``FrameMapper.map_frame`` one frame at a time, as a live loop calls it (points, tracking
     states, hand states and face angles of each frame, the targets written into one array),
     against ``map_session`` on the same frames: microseconds per frame and the largest
@@ -166,15 +177,15 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
 
     The one-frame passes (both settings), the plain Python formulas and the machine's reference
     product (``bench_balance.reference_product``, a 12 x 31 matrix-vector product) are timed
-    in turn within each of ``passes`` rounds, the fastest of each kept: a machine that slows
-    down for a while (a shared host) slows them alike, and the reference printed beside them
-    says how fast the machine ran."""
+    in turn within each of ``rounds`` rounds, one pass of each a round, the rounds started
+    evenly over ``window_s`` seconds: a machine that slows down for a while (a shared host)
+    slows the measures of a round alike. Each measure's fastest round and its median are
+    reported; the reference's say how fast the machine ran."""
     from bench_balance import reference_product
 
     from imitate_eval.config import Config, MappingConfig
     from imitate_eval.mapping import FrameMapper, map_session
     from imitate_eval.robot import load_robot
-    from imitate_eval.simulate import _single_threaded_blas
 
     robot = load_robot("nao")
     session = _frame_session()
@@ -189,7 +200,8 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
     # timed is the calls (and the loop around them), not the slicing of a session array.
     calls = [(points[k], times[k], states[k], hands[k], None if face is None else face[k])
              for k in range(n)]
-    figures: dict = {"session": FRAME_SESSION, "frames": int(n), "passes": passes}
+    figures: dict = {"session": FRAME_SESSION, "frames": int(n), "rounds": rounds,
+                     "window_s": window_s}
     timed = {}
     for label, config in (("default", Config()),
                           ("none", Config(mapping=MappingConfig(temporal_filter="none")))):
@@ -211,7 +223,7 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
         one_pass()      # untimed: the call's compiled specialisation is loaded
         timed[label] = one_pass
         batch_us = min(map_session(session, robot, config).mapping_us_per_frame
-                       for _ in range(passes))
+                       for _ in range(BATCH_PASSES))
         figures[label] = {
             "map_session_us_per_frame": round(batch_us, 2),
             "max_difference_rad": float(np.max(np.abs(mapped - batch.target_rad))),
@@ -227,30 +239,53 @@ def frame_mapper_figures(passes: int = FRAME_PASSES) -> dict:
 
     timed["python"] = python_pass
     timed["reference"] = reference_product(REFERENCE_CALLS)
-    best = dict.fromkeys(timed, math.inf)
-    with _single_threaded_blas():
-        for _ in range(passes):
-            for name, function in timed.items():
-                started = time.perf_counter()
-                function()
-                best[name] = min(best[name], time.perf_counter() - started)
+    seconds = _spread_rounds(timed, rounds, window_s)
+    fastest = {name: min(values) for name, values in seconds.items()}
+    median = {name: float(np.median(values)) for name, values in seconds.items()}
     for label in ("default", "none"):
-        figures[label]["frame_mapper_us_per_frame"] = round(1e6 * best[label] / n, 2)
-    figures["python_plain_formulas_us_per_frame"] = round(1e6 * best["python"] / n, 2)
-    figures["reference_matvec_us"] = round(1e6 * best["reference"] / REFERENCE_CALLS, 3)
+        figures[label]["frame_mapper_us_per_frame"] = round(1e6 * fastest[label] / n, 2)
+        figures[label]["frame_mapper_median_us_per_frame"] = round(1e6 * median[label] / n, 2)
+    figures["python_plain_formulas_us_per_frame"] = round(1e6 * fastest["python"] / n, 2)
+    figures["python_plain_formulas_median_us_per_frame"] = round(1e6 * median["python"] / n, 2)
+    figures["reference_matvec_us"] = round(1e6 * fastest["reference"] / REFERENCE_CALLS, 3)
+    figures["reference_matvec_median_us"] = round(1e6 * median["reference"] / REFERENCE_CALLS,
+                                                  3)
     figures["target_us_per_frame"] = 5.0
     return figures
 
 
+def _spread_rounds(timed: dict, rounds: int, window_s: float) -> dict[str, list[float]]:
+    """``{name: [seconds of each round]}``: each function of ``timed`` called once a round, in
+    turn, round k started ``k * window_s / rounds`` seconds after the first (sleeping between)."""
+    from imitate_eval.simulate import _single_threaded_blas
+
+    seconds: dict[str, list[float]] = {name: [] for name in timed}
+    first = time.perf_counter()
+    with _single_threaded_blas():
+        for k in range(rounds):
+            time.sleep(max(first + k * window_s / rounds - time.perf_counter(), 0.0))
+            for name, function in timed.items():
+                started = time.perf_counter()
+                function()
+                seconds[name].append(time.perf_counter() - started)
+    return seconds
+
+
 def run() -> dict:
     per_frame = frame_mapper_figures()
-    print(f"FrameMapper.map_frame: {per_frame['default']['frame_mapper_us_per_frame']:.2f} "
-          f"us/frame (default filters; {per_frame['none']['frame_mapper_us_per_frame']:.2f} "
-          f"with temporal_filter = none), map_session "
-          f"{per_frame['default']['map_session_us_per_frame']:.2f} us/frame, largest difference "
-          f"{per_frame['default']['max_difference_rad']:.1e} rad; plain formulas in Python "
-          f"{per_frame['python_plain_formulas_us_per_frame']:.1f} us/frame; the reference "
-          f"12 x 31 product {per_frame['reference_matvec_us']:.2f} us in the same rounds")
+    default, none = per_frame["default"], per_frame["none"]
+    print(f"FrameMapper.map_frame, fastest (median) of {per_frame['rounds']} rounds over "
+          f"{per_frame['window_s']:.0f} s: {default['frame_mapper_us_per_frame']:.2f} "
+          f"({default['frame_mapper_median_us_per_frame']:.2f}) us/frame with the default "
+          f"filters, {none['frame_mapper_us_per_frame']:.2f} "
+          f"({none['frame_mapper_median_us_per_frame']:.2f}) with temporal_filter = none; "
+          f"plain formulas in Python {per_frame['python_plain_formulas_us_per_frame']:.1f} "
+          f"({per_frame['python_plain_formulas_median_us_per_frame']:.1f}); the reference "
+          f"12 x 31 product {per_frame['reference_matvec_us']:.2f} "
+          f"({per_frame['reference_matvec_median_us']:.2f}) us in the same rounds")
+    print(f"map_session {default['map_session_us_per_frame']:.2f} us/frame (fastest of "
+          f"{BATCH_PASSES}), largest difference from map_frame "
+          f"{default['max_difference_rad']:.1e} rad")
     # Independent random poses, one per frame: the per-frame formulas (temporal_filter =
     # "none"), which the plain Python loop implements too.
     points = _frames(N_FRAMES)
