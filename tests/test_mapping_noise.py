@@ -134,6 +134,47 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def test_the_template_rotation_is_the_nearest_proper_rotation():
+    # The torso template's fit takes the rotation nearest the cross-covariance M (Kabsch's
+    # problem) from Horn's quaternion; the independent answer is SVD's U diag(1, 1, det) V^T.
+    # M is the fit's warm-started matrix: a turn since the last frame (small, where Newton's
+    # iteration starts from the trace, or any) times a symmetric positive (semi)definite shape,
+    # some nearly flat or of rank 2, some with a negative determinant.
+    rng = np.random.default_rng(11)
+    declined = 0
+    for k in range(400):
+        far = k % 4 == 0
+        turn = random_rotation(rng) if far else _small_turn(rng, 0.3)
+        shape = rng.normal(size=(3, 3))
+        shape = shape @ shape.T
+        if k % 3 == 0:
+            shape[2, :] *= 1e-3
+            shape[:, 2] *= 1e-3
+        if k % 5 == 0:
+            shape = np.diag([1.0, -0.5, 0.2]) @ shape    # det < 0: no proper polar factor
+        m = turn @ shape * rng.uniform(0.01, 10.0)
+        u, s, vt = np.linalg.svd(m)
+        d = np.sign(np.linalg.det(u @ vt))
+        nearest = u @ np.diag([1.0, 1.0, d]) @ vt
+        r = np.full(9, np.nan)
+        if not kernels._horn_rotation(tuple(m.ravel()), r):
+            # Only where the quaternion's scalar part is small (a turn of more than 120
+            # degrees): the first column of the adjugate would lose digits; SVD decides.
+            assert far or d < 0.0
+            assert np.trace(nearest) < 4.0 * kernels.HORN_MIN_W ** 2 - 1.0 + 1e-9
+            declined += 1
+            continue
+        gap = (s[1] + d * s[2]) / s[0]      # the problem's own condition: error ~ eps / gap
+        np.testing.assert_allclose(r.reshape(3, 3), nearest, atol=1e-14 / gap)
+    assert declined > 0
+
+
+def _small_turn(rng: np.random.Generator, sd_rad: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(rng.normal(scale=sd_rad, size=3)).as_matrix()
+
+
 def test_the_limb_fit_leaves_an_ideal_chain_where_it_is():
     rng = np.random.default_rng(8)
     params = AngleRules().params()

@@ -90,10 +90,14 @@ def _link_turns_since_seen(session, a: str, b: str) -> np.ndarray:
 def test_no_target_jumps_without_a_fast_link(runs, name):
     session, result = runs[name]
     frames = result.frames
+    # The continuity rule moves a target at most max_jump_rad a frame unless a deciding link
+    # turned fast; a step of exactly that much is the rule at work (rounding puts it a few
+    # ulps either side), so a jump is a step beyond it.
+    limit = Config().mapping.max_jump_rad + 1e-9
     for joint, links in DECIDING.items():
         for prefix, side in (("L", "Left"), ("R", "Right")):
             target = frames[f"target_{prefix}{joint}"].to_numpy()
-            jumps = np.flatnonzero(np.abs(np.diff(target)) > 1.0) + 1
+            jumps = np.flatnonzero(np.abs(np.diff(target)) > limit) + 1
             if not jumps.size:
                 continue
             fast = np.zeros(len(target), dtype=bool)

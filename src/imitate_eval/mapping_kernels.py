@@ -224,8 +224,9 @@ def _rotate_back(R, a):
 
 @_compiled()
 def _kabsch_svd(p, body, T, use, cP, cT, R):
-    """The least-squares rotation by SVD (Kabsch), where the polar iteration fails (a
-    cross-covariance that is singular or would give a reflection)."""
+    """The least-squares rotation by SVD (Kabsch), where Horn's quaternion is ill-determined
+    (:func:`_horn_rotation`: a turn of more than 120 degrees since the last frame, or no
+    cross-covariance)."""
     H = np.zeros((3, 3))
     for a in range(len(body)):
         if use & (1 << a):
@@ -242,48 +243,81 @@ def _kabsch_svd(p, body, T, use, cP, cT, R):
             R[3 * i + j] = M[i, j]
 
 
-#: The last step of the polar iteration: the error it leaves is below 1e-16.
-POLAR_DONE = 1e-8
+#: Newton's iteration on the quartic stops once a step is below this fraction of the root: the
+#: convergence is quadratic, so the root is then exact to rounding.
+HORN_DONE = 1e-11
+#: The quaternion's scalar part below which the rotation is left to the SVD: the first column
+#: of the adjugate is that part times the quaternion, and loses precision as it vanishes (the
+#: warm start keeps it near 1: it is cos(theta / 2) of the turn since the last frame).
+HORN_MIN_W = 0.5
 
 
 @_compiled()
-def _polar_rotation(m, R):
-    """The rotation nearest the 3x3 matrix ``m`` (a row-major 9-tuple), into ``R``: its
-    orthogonal polar factor by Newton's iteration with scaling (Higham), quadratic
-    from the start. False where ``m`` is singular or the factor is a reflection (then SVD
-    decides)."""
-    a, b, c, d, e, f, g, h, i = m
-    for _ in range(20):
-        # The inverse transpose is the cofactor matrix over the determinant.
-        c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
-        c10, c11, c12 = c * h - b * i, a * i - c * g, b * g - a * h
-        c20, c21, c22 = b * f - c * e, c * d - a * f, a * e - b * d
-        det = a * c00 + b * c01 + c * c02
-        if not abs(det) > 1e-300:
-            return False
-        # Scaling speeds up the first steps (any positive factor keeps the same limit); near
-        # convergence |det| is 1 and it is left out. The factor brings the root mean square
-        # of the singular values to 1 (one square root: the determinant's cube root, in
-        # libm, was a twentieth of the whole frame).
-        if abs(abs(det) - 1.0) > 1e-3:
-            zeta = math.sqrt(3.0 / (a * a + b * b + c * c + d * d + e * e + f * f + g * g
-                                    + h * h + i * i))
-        else:
-            zeta = 1.0
-        u, v = 0.5 * zeta, 0.5 / (zeta * det)
-        na, nb, nc = u * a + v * c00, u * b + v * c01, u * c + v * c02
-        nd, ne, nf = u * d + v * c10, u * e + v * c11, u * f + v * c12
-        ng, nh, ni = u * g + v * c20, u * h + v * c21, u * i + v * c22
-        change = max(abs(na - a), abs(nb - b), abs(nc - c), abs(nd - d), abs(ne - e),
-                     abs(nf - f), abs(ng - g), abs(nh - h), abs(ni - i))
-        a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
-        # Quadratic convergence: a step of ``change`` leaves an error of about change^2 / 2,
-        # below rounding (1e-16) once the step is below POLAR_DONE.
-        if change < POLAR_DONE:
+def _horn_rotation(m, R):
+    """The rotation nearest the 3x3 matrix ``m`` (a row-major 9-tuple, ``sum b t^T`` of
+    ``b ~ R t``), into ``R``: the unit quaternion of the largest eigenvalue of Horn's symmetric
+    4x4 matrix K (Horn 1987), that eigenvalue by Newton's iteration on K's characteristic
+    polynomial (Theobald 2005, "QCP"), the quaternion from the first column of
+    adj(K - lambda I). The same rotation as the polar factor, proper by construction. False
+    where the eigenvector is ill-determined (then SVD decides)."""
+    sxx, syx, szx, sxy, syy, szy, sxz, syz, szz = m       # Horn's S = sum t b^T = m^T
+    k00, k11 = sxx + syy + szz, sxx - syy - szz
+    k22, k33 = syy - sxx - szz, szz - sxx - syy
+    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
+    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
+    # P(x) = x^4 + c2 x^2 + c1 x + c0 (K is traceless): c2 = -2 |S|^2, c1 = -8 det S, c0 = det K.
+    f2 = (sxx * sxx + sxy * sxy + sxz * sxz + syx * syx + syy * syy + syz * syz + szx * szx
+          + szy * szy + szz * szz)
+    c2 = -2.0 * f2
+    c1 = -8.0 * (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx)
+                 + sxz * (syx * szy - syy * szx))
+    a0, a1, a2 = k00 * k11 - k01 * k01, k00 * k12 - k02 * k01, k00 * k13 - k03 * k01
+    a3, a4, a5 = k01 * k12 - k02 * k11, k01 * k13 - k03 * k11, k02 * k13 - k03 * k12
+    b5, b4, b3 = k22 * k33 - k23 * k23, k12 * k33 - k13 * k23, k12 * k23 - k13 * k22
+    b2, b1, b0 = k02 * k33 - k03 * k23, k02 * k23 - k03 * k22, k02 * k13 - k03 * k12
+    c0 = a0 * b5 - a1 * b4 + a2 * b3 + a3 * b2 - a4 * b1 + a5 * b0
+    # The largest root is the sum of the singular values (the last one signed by det S):
+    # at most sqrt(3 |S|^2), and at least tr S = tr(I^T m) (the rotation I is one candidate).
+    # P is convex where x^2 > |S|^2 / 3, which holds at and above the largest root (at least
+    # the largest singular value), so from the upper bound Newton's iteration falls
+    # monotonically. The warm-started m is a small turn of a symmetric matrix, whose trace is
+    # within the turn's square of the root: where the trace is positive, P convex from there
+    # on, negative and rising, P has one root above it (the largest: the trace is a lower
+    # bound), the first step lands just above it by convexity, and two or three steps
+    # finish instead of five to eight.
+    x = math.sqrt(3.0 * f2)
+    trace = sxx + syy + szz
+    t2 = trace * trace
+    if (trace > 0.0 and 3.0 * t2 > f2 and (t2 + c2) * t2 + c1 * trace + c0 < 0.0
+            and (4.0 * t2 + 2.0 * c2) * trace + c1 > 0.0):
+        x = trace
+    slope = 0.0
+    for _ in range(50):
+        x2 = x * x
+        slope = (4.0 * x2 + 2.0 * c2) * x + c1
+        step = ((x2 + c2) * x2 + c1 * x + c0) / slope
+        x -= step
+        if not abs(step) > HORN_DONE * x:
             break
-    if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
+    # adj(K - x I) = -P'(x) q q^T at the root: its first column is -P'(x) w q.
+    d1, d2, d3 = k11 - x, k22 - x, k33 - x
+    m23 = d2 * d3 - k23 * k23
+    m13 = k12 * d3 - k23 * k13
+    m12 = k12 * k23 - d2 * k13
+    w = d1 * m23 - k12 * m13 + k13 * m12
+    qx = -(k01 * m23 - k12 * (k02 * d3 - k23 * k03) + k13 * (k02 * k23 - d2 * k03))
+    qy = k01 * m13 - d1 * (k02 * d3 - k23 * k03) + k13 * (k02 * k13 - k12 * k03)
+    qz = -(k01 * m12 - d1 * (k02 * k23 - d2 * k03) + k12 * (k02 * k13 - k12 * k03))
+    n2 = w * w + qx * qx + qy * qy + qz * qz
+    if not (n2 > HORN_MIN_W * HORN_MIN_W * slope * slope and n2 > 1e-300):
         return False
-    R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8] = a, b, c, d, e, f, g, h, i
+    s = 1.0 / math.sqrt(n2)
+    w, qx, qy, qz = w * s, qx * s, qy * s, qz * s
+    ww, xx, yy, zz = w * w, qx * qx, qy * qy, qz * qz
+    xy, xz, yz, wx, wy, wz = qx * qy, qx * qz, qy * qz, w * qx, w * qy, w * qz
+    R[0], R[1], R[2] = ww + xx - yy - zz, 2.0 * (xy - wz), 2.0 * (xz + wy)
+    R[3], R[4], R[5] = 2.0 * (xy + wz), ww - xx + yy - zz, 2.0 * (yz - wx)
+    R[6], R[7], R[8] = 2.0 * (xz - wy), 2.0 * (yz + wx), ww - xx - yy + zz
     return True
 
 
@@ -342,13 +376,14 @@ def _fit(p, body, T, use, R):
             m6 += s * bn[2] * tn[0]
             m7 += s * bn[2] * tn[1]
             m8 += s * bn[2] * tn[2]
-    # Warm start: the polar factor of R0^T M is R0^T times that of M, and with R0 the last
-    # frame's rotation R0^T M is nearly symmetric positive definite, where Newton's iteration
-    # needs two or three steps instead of six or more.
+    # Warm start: the rotation nearest R0^T M is R0^T times the one nearest M, and with R0 the
+    # last frame's rotation it is a small turn: its quaternion's scalar part is near 1 (the
+    # adjugate's first column decides it to rounding) and the trace starts Newton's iteration
+    # next to the root.
     r0 = (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8])
     near = _mat3((r0[0], r0[3], r0[6], r0[1], r0[4], r0[7], r0[2], r0[5], r0[8]),
                  (m0, m1, m2, m3, m4, m5, m6, m7, m8))
-    if _polar_rotation(near, R):
+    if _horn_rotation(near, R):
         turned = _mat3(r0, (R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8]))
         for i in range(9):
             R[i] = turned[i]
