@@ -142,7 +142,7 @@ def _best_of(function, repeats: int) -> float:
 #: by other processes on a shared machine).
 #: Rounds of the one-frame figures, spread evenly over ``FRAME_WINDOW_S`` seconds of wall time.
 #: The machines this runs on are shared: measured on one, everything it runs (this step, a plain
-#: Python loop, the reference product) takes 1.5 to 3.5 times as long for seconds to a minute
+#: Python loop, the reference product) takes up to 3.7 times as long for seconds to a minute
 #: at a time. Rounds spread over a minute sample its uncontended stretches; the fastest round
 #: is what the step itself costs, the median what a loop on the busy machine saw (Python's
 #: timeit takes the minimum for the same reason: slower repeats are other processes' doing).
